@@ -35,6 +35,7 @@ from typing import Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ..geometry import normals_to_log_depth_gradients, pixel_rays, safe_normalize
 from ._checks import check_image_shapes, check_positive_in_mask, is_traced
@@ -61,14 +62,25 @@ class RefineConfig:
         pair_confidence: ``"min"`` or ``"mean"`` of the two pixels' confidences for a pair term.
         min_cos: below this ``|n.r| / |r|`` a normal is unusable (confidence 0).
         grazing_cos: from ``min_cos`` to this value the confidence ramps (smoothstep) from 0 to 1.
+        prior_scale: a global factor ``beta`` on the prior term's weight, ``beta (1 - Lambda)``
+            (1 = the paper's Eq. 3 exactly). With a gradient term on pixel differences and a
+            value term on the prior, the prior decides every wavelength longer than about
+            ``2 pi Lambda / (beta (1 - Lambda))`` pixels, so with ``beta = 1`` and ``Lambda ~ 0.9``
+            the prior's low-frequency error (the larger one for a monocular prior) survives;
+            ``beta < 1`` lets accurate normals decide the shape and the prior its scale and the
+            low-confidence regions.
         solver: the linear / L-BFGS solver settings.
+        crop_to_mask: with concrete inputs, solve :func:`refine_depth` on the mask's bounding box
+            (sides rounded up to 32 px; each new box shape compiles once). Same minimiser.
     """
 
     confidence_floor: float = 1e-2
     pair_confidence: Literal["min", "mean"] = "min"
     min_cos: float = 0.05
     grazing_cos: float = 0.25
+    prior_scale: float = 1.0
     solver: SolverConfig = SolverConfig()
+    crop_to_mask: bool = True
 
     def __post_init__(self):
         if not 0.0 < self.confidence_floor <= 1.0:
@@ -77,6 +89,8 @@ class RefineConfig:
             raise ValueError(f"pair_confidence must be 'min' or 'mean', got {self.pair_confidence!r}")
         if not 0.0 < self.min_cos < self.grazing_cos <= 1.0:
             raise ValueError(f"need 0 < min_cos < grazing_cos <= 1, got {self.min_cos}, {self.grazing_cos}")
+        if not self.prior_scale > 0:
+            raise ValueError(f"prior_scale must be > 0, got {self.prior_scale}")
 
 
 class RefineResult(NamedTuple):
@@ -179,6 +193,50 @@ def _log_depth_problem(zeta_pd, g, lam_pair_src, rho, mask, how) -> GridLeastSqu
     return GridLeastSquares(w_h, -w_h, t_h, w_v, -w_v, t_v, rho, jnp.zeros_like(rho))
 
 
+_BOX_STEP = 32  # crop sides are multiples of this (few distinct shapes, hence few compilations)
+
+
+def _mask_box(mask, shape):
+    """Static crop ``(v0, u0, h, w)`` covering the mask, sides rounded up to ``_BOX_STEP``, or None
+    when that would not be smaller than the frame."""
+    H, W = shape
+    m = np.asarray(mask).astype(bool)
+    if not m.any():
+        return None
+    vs, us = np.nonzero(m.any(axis=1))[0], np.nonzero(m.any(axis=0))[0]
+    h = min(H, -(-(int(vs[-1]) - int(vs[0]) + 1) // _BOX_STEP) * _BOX_STEP)
+    w = min(W, -(-(int(us[-1]) - int(us[0]) + 1) // _BOX_STEP) * _BOX_STEP)
+    if h * w >= H * W:
+        return None
+    return min(int(vs[0]), H - h), min(int(us[0]), W - w), h, w
+
+
+def _on_mask_box(fn, arrays, **static):
+    """Runs ``fn(depth_prior, normals, confidence, mask, K, **static)`` on the mask's bounding box.
+
+    Pixels outside the mask are decoupled from the problem (no pair term, correction exactly 0),
+    so solving on any crop that contains the mask gives the full-frame minimiser; only the
+    iterates differ (within the solver tolerance). Used when the mask is concrete (the per-view
+    call of the pipeline); under an outer jit/vmap/grad the mask is traced and the full frame is
+    solved. The crop is padded back to the frame (0 outside the mask, as always).
+    """
+    depth_prior, normals, confidence, mask, K = arrays
+    if not static["config"].crop_to_mask or is_traced(*[a for a in arrays if a is not None]):
+        return fn(*arrays, **static)
+    H, W = np.shape(mask)
+    box = _mask_box(mask, (H, W))
+    if box is None:
+        return fn(*arrays, **static)
+    v0, u0, h, w = box
+    crop = lambda a: None if a is None else jnp.asarray(a)[v0:v0 + h, u0:u0 + w]  # noqa: E731
+    Kc = np.array(K, dtype=np.float64, copy=True)
+    Kc[0, 2] -= u0 * Kc[2, 2]
+    Kc[1, 2] -= v0 * Kc[2, 2]
+    out = fn(crop(depth_prior), crop(normals), crop(confidence), crop(mask), Kc.astype(np.asarray(K).dtype), **static)
+    pad = lambda a: jnp.pad(a, ((v0, H - v0 - h), (u0, W - u0 - w)))  # noqa: E731
+    return out._replace(depth=pad(out.depth), log_depth=pad(out.log_depth), confidence=pad(out.confidence))
+
+
 def _finish(zeta_pd, x, mask, lam, info) -> RefineResult:
     zeta = jnp.where(mask, zeta_pd + x, 0.0)
     depth = jnp.where(mask, jnp.exp(zeta), 0.0)
@@ -190,7 +248,9 @@ def refine_depth(depth_prior, normals, confidence, mask, K, config: RefineConfig
 
     Pure, jittable (``config`` static), vmappable over views, and differentiable w.r.t.
     ``depth_prior``, ``normals``, ``confidence`` (implicit adjoint). See the module docstring for
-    the exact discretisation.
+    the exact discretisation. Called with concrete arrays (not under jit/vmap/grad), it solves on
+    the mask's bounding box (sides rounded up to 32 pixels) and pads the result back to the frame:
+    the same minimiser, ~1.5-2x faster for a typical object (:func:`_on_mask_box`).
 
     Args:
         depth_prior: ``(H, W)`` metric z-depth prior (already scale/shift aligned, see
@@ -206,7 +266,7 @@ def refine_depth(depth_prior, normals, confidence, mask, K, config: RefineConfig
         :class:`RefineResult` (depth 0 outside the mask).
     """
     _validate(depth_prior, normals, mask, K, confidence)
-    return _refine_depth(depth_prior, normals, confidence, mask, K, config)
+    return _on_mask_box(_refine_depth, (depth_prior, normals, confidence, mask, K), config=config)
 
 
 @functools.partial(jax.jit, static_argnames="config")
@@ -214,7 +274,7 @@ def _refine_depth(depth_prior, normals, confidence, mask, K, config):
     depth_prior, normals, mask, K, zeta_pd = _prepare(depth_prior, normals, mask, K)
     g, _, weight = _normal_gradients(normals, mask, K, config)
     lam = jnp.clip(jnp.nan_to_num(jnp.asarray(confidence, zeta_pd.dtype), nan=0.0), 0.0, 1.0) * weight
-    rho = jnp.maximum(1.0 - lam, config.confidence_floor)
+    rho = config.prior_scale * jnp.maximum(1.0 - lam, config.confidence_floor)
     p = _log_depth_problem(zeta_pd, g, lam, rho, mask, config.pair_confidence)
     x, info = solve_grid_least_squares(p, config.solver)
     return _finish(zeta_pd, x, mask, lam, info)
@@ -263,7 +323,7 @@ def _refine_depth_constant(depth_prior, normals, mask, K, value, config):
     depth_prior, normals, mask, K, zeta_pd = _prepare(depth_prior, normals, mask, K)
     g, _, weight = _normal_gradients(normals, mask, K, config)
     lam = jnp.clip(jnp.asarray(value, zeta_pd.dtype), 0.0, 1.0) * weight
-    rho = jnp.maximum(1.0 - lam, config.confidence_floor)
+    rho = config.prior_scale * jnp.maximum(1.0 - lam, config.confidence_floor)
     p = _log_depth_problem(zeta_pd, g, lam, rho, mask, config.pair_confidence)
     x, info = solve_grid_least_squares(p, config.solver)
     return _finish(zeta_pd, x, mask, lam, info)

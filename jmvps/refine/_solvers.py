@@ -12,7 +12,23 @@ Both solvers work on the same well-scaled reformulation of the normal equations
   ``c = kappa0 / lambda_low``, ``lambda_low = min_p rho_p^2 / diag(A)_p <= lambda_min(A~)`` (a cheap
   lower bound) and ``kappa0 = max(1, 200 n eps)``: a scalar preconditioner leaves the CG iterates
   unchanged but multiplies the tested ratio by ``c``, which removes the spurious breakdown. The
-  same guard is used by the CG of the implicit adjoints (``_NormalisedCG``).
+  same guard is used by the CG of the implicit adjoints (``_NormalisedCG``). This is the
+  ``preconditioner="jacobi"`` path.
+
+Multigrid (``preconditioner="multigrid"``, the default). Jacobi-preconditioned CG needs ~200
+iterations on a 250x250 view (the prior weight ``rho^2`` can be 1e-4 of the pair weights, so the
+operator is a weakly screened Laplacian); one aggregation-multigrid V-cycle (:mod:`._multigrid`) as
+preconditioner cuts that to ~15 (CG, ``_MultigridPCG``, a lineax solver of our own) and serves as
+the initial inverse Hessian ``H0`` of L-BFGS (``_two_loop``): optimistix's L-BFGS has no hook for a
+preconditioner (its ``H0`` is ``gamma I``), so ``_GradientNormLBFGS`` keeps optimistix's L-BFGS
+machinery (``AbstractLBFGS``: descent, line search, history buffers, termination, implicit
+adjoint) and replaces only the two-loop operator by one seeded with the V-cycle. On the benchmark
+view this takes L-BFGS from ~110 to ~20 steps to a 1e-4 relative energy gap. Solving in a
+multigrid-scaled *variable* instead (unmodified optimistix L-BFGS on ``y = C z``) needs a factored
+preconditioner ``C C^T ~ A^-1``, which the V-cycle is not; additive (BPX-like) factored multilevel
+bases with piecewise-constant aggregates are poorly conditioned, so we did not take that route.
+The V-cycle is a fixed SPD linear map built from ``stop_gradient`` coefficients, so the implicit
+adjoints (whose linear solves use the same preconditioned CG) stay exact.
 
 The scalings are wrapped in ``stop_gradient``: ``x = S (S A S)^-1 S b = A^-1 b`` for any constant
 ``S``, so the implicit derivatives (lineax's and optimistix's ``ImplicitAdjoint``) are exact.
@@ -31,7 +47,7 @@ residual in float32). What we do, and measured in ``benchmarks/bench_refine.py``
       ``|b^|_rms = 1``), not on Cauchy steps in ``y`` and ``f``.
   Measured (tests/refine, benchmarks/bench_refine.py): float32 L-BFGS now reaches 1e-6 relative
   residual and agrees with CG to ~1e-5 in the correction; with plain optimistix BacktrackingArmijo
-  the same problem stalls at 1.7e-4 after ~75 accepted steps.
+  the same problem stalls at 1.7e-4 after ~75 accepted steps. (1)-(5) hold for both ``H0``.
 Float64 is not used: it needs ``jax_enable_x64`` globally; the code is dtype-generic and runs in
 float64 when the inputs are float64 (the gradient tests do that).
 """
@@ -41,11 +57,13 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Literal, NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import lineax as lx
 import optimistix as optx
 
+from ._multigrid import Hierarchy, build_hierarchy, stencil_from_problem, v_cycle
 from ._problem import GridLeastSquares, energy, normal_diagonal, normal_matvec, normal_rhs
 
 __all__ = ["SolverConfig", "SolveInfo", "solve_grid_least_squares"]
@@ -58,10 +76,14 @@ class SolverConfig:
     """How to solve the refinement's normal equations.
 
     Attributes:
-        method: ``"cg"`` (lineax conjugate gradient on the Jacobi-scaled normal equations, the fast
-            path) or ``"lbfgs"`` (optimistix L-BFGS on the scaled correction, the design's choice).
+        method: ``"cg"`` (conjugate gradient through ``lineax.linear_solve`` on the Jacobi-scaled
+            normal equations, the fast path) or ``"lbfgs"`` (optimistix L-BFGS on the scaled
+            correction, the design's choice).
         tol: stop when the relative RMS residual ``|A x - b|_S / |b|_S`` (Jacobi-scaled) is below it;
             for L-BFGS this is the RMS gradient of the scaled objective.
+        preconditioner: ``"multigrid"`` (one aggregation V-cycle: CG's preconditioner and L-BFGS's
+            initial inverse Hessian; default) or ``"jacobi"`` (diagonal only: ``lineax.CG`` and
+            optimistix's own L-BFGS two-loop, the earlier solvers).
         max_steps: iteration cap (CG iterations / L-BFGS steps).
         history_length: L-BFGS memory. 3 by default: on 250x250 a step of optimistix's L-BFGS
             costs ~1.0 ms + 0.35 ms per stored pair (this CPU), while the steps to a given residual
@@ -72,12 +94,15 @@ class SolverConfig:
 
     method: Literal["cg", "lbfgs"] = "cg"
     tol: float = 1e-5
+    preconditioner: Literal["multigrid", "jacobi"] = "multigrid"
     max_steps: int = 3000
     history_length: int = 3
     adjoint_tol: float = 1e-7
     adjoint_max_steps: int = 8000
 
     def __post_init__(self):
+        if self.preconditioner not in ("multigrid", "jacobi"):
+            raise ValueError(f"SolverConfig.preconditioner must be 'multigrid' or 'jacobi', got {self.preconditioner!r}")
         if self.method not in ("cg", "lbfgs"):
             raise ValueError(f"SolverConfig.method must be 'cg' or 'lbfgs', got {self.method!r}")
         if not self.tol > 0 or not self.adjoint_tol > 0:
@@ -127,6 +152,22 @@ def _scaling(p: GridLeastSquares) -> _Scaling:
     return _Scaling(s, beta, c, sb / beta)
 
 
+class _Multigrid(NamedTuple):
+    """The V-cycle preconditioner of the Jacobi-scaled operator ``A~ = S A S``:
+    ``A~^-1 = S^-1 A^-1 S^-1 ~ S^-1 V S^-1`` with ``V`` one V-cycle on ``A`` (:mod:`._multigrid`)."""
+
+    hierarchy: Hierarchy
+    sqrt_d: jnp.ndarray  # (H, W) S^-1 = diag(A)^(1/2)
+
+    def apply(self, r):
+        return self.sqrt_d * v_cycle(self.hierarchy, self.sqrt_d * r)
+
+
+def _multigrid(p: GridLeastSquares, sc: _Scaling) -> _Multigrid:
+    p = jax.lax.stop_gradient(p)
+    return _Multigrid(build_hierarchy(stencil_from_problem(p)), jax.lax.stop_gradient(1.0 / sc.s))
+
+
 def _scaled_matvec(y, args):
     p, sc = args
     return sc.s * normal_matvec(p, sc.s * y)
@@ -172,19 +213,96 @@ class _NormalisedCG(lx.AbstractLinearSolver):
         return True
 
 
-def _adjoint_cg(config: SolverConfig, c) -> _NormalisedCG:
+class _MultigridPCG(lx.AbstractLinearSolver):
+    """Conjugate gradient preconditioned by one multigrid V-cycle, as a lineax solver.
+
+    A lineax solver so that ``lx.linear_solve`` provides the implicit derivatives (its transpose
+    rule solves the adjoint system with this same solver; the operator is symmetric). Our own
+    loop rather than ``lx.CG`` with the V-cycle as its ``preconditioner``: per iteration it makes
+    one pass for ``A p`` and ``p.Ap``, one for the ``x, r`` update and ``|r|``, the V-cycle and
+    one for ``z.r`` and ``p``, against ``lx.CG``'s extra passes for its two termination norms and
+    its extra iterations for the step-size criterion (with the same V-cycle: 23 vs 16 iterations
+    and ~2.5x the time on the benchmark view), and it has no spurious breakdown test (see the
+    module docstring); it stops when ``p.Ap <= 0`` or ``z.r <= 0`` instead (exact solution or
+    round-off floor). The right-hand side is normalised to unit RMS, so ``tol`` is the relative
+    RMS residual ``|A~ y - b^|_rms / |b^|_rms``.
+    """
+
+    tol: float
+    max_steps: int
+    multigrid: Any  # _Multigrid
+    report_failure: bool = True
+
+    def init(self, operator, options):
+        del options
+        return operator
+
+    def compute(self, state, vector, options):
+        del options
+        op = state
+        mg = jax.lax.stop_gradient(self.multigrid)
+        scale = _rms(vector)
+        scale = jnp.where(scale > 0, scale, 1.0)
+        b = vector / scale
+        tol2 = jnp.asarray(self.tol, b.dtype) ** 2
+
+        def cond(carry):
+            _, _, _, _, rr, ok, k = carry
+            return ok & (rr > tol2) & (k < self.max_steps)
+
+        def body(carry):
+            x, r, p, gamma, _, _, k = carry
+            q = op.mv(p)
+            pq = jnp.sum(p * q)
+            alpha = jnp.where(pq > 0, gamma / jnp.where(pq > 0, pq, 1.0), 0.0)
+            x = x + alpha * p
+            r = r - alpha * q
+            z = mg.apply(r)
+            gamma_new = jnp.sum(z * r)
+            p = z + (gamma_new / gamma) * p
+            ok = (pq > 0) & (gamma_new > 0)
+            return x, r, p, jnp.where(ok, gamma_new, gamma), jnp.mean(r * r), ok, k + 1
+
+        z = mg.apply(b)
+        gamma = jnp.sum(z * b)
+        init = (jnp.zeros_like(b), b, z, jnp.where(gamma > 0, gamma, 1.0), jnp.mean(b * b), gamma > 0,
+                jnp.asarray(0, jnp.int32))
+        x, _, _, _, rr, _, k = jax.lax.while_loop(cond, body, init)
+        if self.report_failure:
+            result = lx.RESULTS.where(rr <= tol2, lx.RESULTS.successful, lx.RESULTS.max_steps_reached)
+        else:
+            # An adjoint solve that used all its steps is still the best estimate available; never
+            # make a backward pass throw (the forward result carries the flag).
+            result = lx.RESULTS.successful
+        return x * scale, result, {"num_steps": k}
+
+    def transpose(self, state, options):
+        return state, options
+
+    def conj(self, state, options):
+        return state, options
+
+    def assume_full_rank(self):
+        return True
+
+
+def _adjoint_cg(config: SolverConfig, c, mg):
+    if mg is not None:
+        return _MultigridPCG(config.adjoint_tol, config.adjoint_max_steps, mg, report_failure=False)
     return _NormalisedCG(lx.CG(rtol=0.0, atol=config.adjoint_tol, norm=optx.rms_norm,
                                max_steps=config.adjoint_max_steps), c, report_failure=False)
 
 
-def _solve_cg(p: GridLeastSquares, sc: _Scaling, config: SolverConfig):
+def _solve_cg(p: GridLeastSquares, sc: _Scaling, config: SolverConfig, mg):
     structure = jax.eval_shape(lambda: sc.b_hat)
     op = lx.FunctionLinearOperator(lambda y: _scaled_matvec(y, (p, sc)), structure, tags=_PSD_TAGS)
-    cg = lx.CG(rtol=0.0, atol=config.tol, norm=optx.rms_norm, max_steps=config.max_steps)
-    sol = lx.linear_solve(op, sc.b_hat, solver=_NormalisedCG(cg, sc.c), throw=False)
-    # The operator carries the factor c: (c A~) y' = b^  =>  y = c y'.
-    y = sol.value
-    return y, sol.stats["num_steps"], sol.result == lx.RESULTS.successful
+    if mg is not None:
+        solver = _MultigridPCG(config.tol, config.max_steps, mg)
+    else:
+        cg = lx.CG(rtol=0.0, atol=config.tol, norm=optx.rms_norm, max_steps=config.max_steps)
+        solver = _NormalisedCG(cg, sc.c)
+    sol = lx.linear_solve(op, sc.b_hat, solver=solver, throw=False)
+    return sol.value, sol.stats["num_steps"], sol.result == lx.RESULTS.successful
 
 
 class _LineSearchState(NamedTuple):
@@ -236,6 +354,44 @@ class _GradientNormLBFGS(optx.AbstractLBFGS):
     history_length: int
     verbose: Any
     gtol: float
+    multigrid: Any = None  # _Multigrid: initial inverse Hessian of the two-loop recursion
+
+    def init_hessian(self, y, f, grad):
+        f_info, state = super().init_hessian(y, f, grad)
+        return self._preconditioned(f_info, state), state
+
+    def update_hessian(self, y, y_eval, f_info, f_eval_info, hessian_update_state):
+        if self.multigrid is None:
+            return super().update_hessian(y, y_eval, f_info, f_eval_info, hessian_update_state)
+        # optimistix's update with our operator: store the pair (s, y) when s.y > eps, in place.
+        st = hessian_update_state
+        s_k = y_eval - y
+        y_k = f_eval_info.grad - f_info.grad
+        inner = jnp.sum(s_k * y_k)
+        ok = inner > jnp.finfo(inner.dtype).eps
+        i = st.index_start % self.history_length
+        st = eqx.tree_at(
+            lambda t: (t.index_start, t.y_diff_history, t.grad_diff_history, t.inner_history), st,
+            (st.index_start + ok.astype(st.index_start.dtype),
+             st.y_diff_history.at[i].set(jnp.where(ok, s_k, st.y_diff_history[i])),
+             st.grad_diff_history.at[i].set(jnp.where(ok, y_k, st.grad_diff_history[i])),
+             st.inner_history.at[i].set(jnp.where(ok, 1.0 / jnp.where(ok, inner, 1.0), st.inner_history[i]))))
+        new = self._preconditioned(optx.FunctionInfo.EvalGradHessianInv(
+            f_eval_info.f, f_eval_info.grad, f_info.hessian_inv), st)
+        # Keep the operator's static part (its jaxpr) from the previous step, as optimistix does:
+        # the accepted/rejected branches of its step must return identical pytree structures.
+        op = eqx.combine(eqx.filter(f_info.hessian_inv, eqx.is_array, inverse=True),
+                         eqx.filter(new.hessian_inv, eqx.is_array))
+        return optx.FunctionInfo.EvalGradHessianInv(f_eval_info.f, f_eval_info.grad, op), st
+
+    def _preconditioned(self, f_info, state):
+        """Replaces optimistix's ``H0 = gamma I`` two-loop operator by one with ``H0 = M``."""
+        if self.multigrid is None:
+            return f_info
+        mg = jax.lax.stop_gradient(self.multigrid)
+        op = lx.FunctionLinearOperator(lambda g: _two_loop(g, state, mg), jax.eval_shape(lambda: f_info.grad),
+                                       tags=lx.positive_semidefinite_tag)
+        return optx.FunctionInfo.EvalGradHessianInv(f_info.f, f_info.grad, op)
 
     def terminate(self, fn, y, args, options, state, tags):
         _, sc = args
@@ -243,6 +399,32 @@ class _GradientNormLBFGS(optx.AbstractLBFGS):
         small = _rms(g) <= self.gtol
         done = jnp.logical_and(jnp.logical_not(state.first_step), small)
         return done, optx.RESULTS.successful
+
+
+def _two_loop(g, state, mg):
+    """L-BFGS inverse-Hessian product ``H g`` (Nocedal & Wright, Alg. 7.4) with ``H0 = M`` (the
+    V-cycle) on optimistix's history buffers (``y_diff_history`` = s, ``grad_diff_history`` = y,
+    ``inner_history`` = 1 / s.y, unfilled slots 0, newest at ``index_start - 1``).
+
+    No ``gamma = s.y / y.M y`` rescaling of ``H0``: ``M ~ A~^-1`` is already scaled (eigenvalues of
+    ``M A~`` in (0, ~1.5]) and the factor would cost one more V-cycle per step.
+    """
+    m = state.history_length
+    order = (state.index_start - 1 - jnp.arange(m)) % m  # newest first
+    s_hist, y_hist, rho = state.y_diff_history, state.grad_diff_history, state.inner_history
+    q = g
+    alphas = []
+    for i in range(m):
+        j = order[i]
+        a = rho[j] * jnp.sum(s_hist[j] * q)
+        q = q - a * y_hist[j]
+        alphas.append(a)
+    r = mg.apply(q)
+    for i in reversed(range(m)):
+        j = order[i]
+        b = rho[j] * jnp.sum(y_hist[j] * r)
+        r = r + (alphas[i] - b) * s_hist[j]
+    return r
 
 
 def _no_verbose(**kwargs):
@@ -255,15 +437,15 @@ def _lbfgs_objective(y, args):
     return 0.5 * jnp.sum(y * ay) - jnp.sum(sc.b_hat * y)
 
 
-def _solve_lbfgs(p: GridLeastSquares, sc: _Scaling, config: SolverConfig):
+def _solve_lbfgs(p: GridLeastSquares, sc: _Scaling, config: SolverConfig, mg):
     solver = _GradientNormLBFGS(
         rtol=0.0, atol=0.0, norm=optx.rms_norm, use_inverse=True, descent=optx.NewtonDescent(),
         search=_ResolvedArmijo(), history_length=config.history_length,
-        verbose=_no_verbose, gtol=config.tol,
+        verbose=_no_verbose, gtol=config.tol, multigrid=mg,
     )
     sol = optx.minimise(
         _lbfgs_objective, solver, jnp.zeros_like(sc.b_hat), args=(p, sc), max_steps=config.max_steps,
-        throw=False, tags=_PSD_TAGS, adjoint=optx.ImplicitAdjoint(linear_solver=_adjoint_cg(config, sc.c)),
+        throw=False, tags=_PSD_TAGS, adjoint=optx.ImplicitAdjoint(linear_solver=_adjoint_cg(config, sc.c, mg)),
     )
     return sol.value, sol.stats["num_steps"], sol.result == optx.RESULTS.successful
 
@@ -285,10 +467,11 @@ def solve_grid_least_squares(p: GridLeastSquares, config: SolverConfig = SolverC
     if p.rho.ndim != 2:
         raise ValueError(f"solve_grid_least_squares expects an (H, W) problem (vmap for batches), got rho {p.rho.shape}")
     sc = _scaling(p)
+    mg = _multigrid(p, sc) if config.preconditioner == "multigrid" else None
     if config.method == "cg":
-        y, steps, ok = _solve_cg(p, sc, config)
+        y, steps, ok = _solve_cg(p, sc, config, mg)
     else:
-        y, steps, ok = _solve_lbfgs(p, sc, config)
+        y, steps, ok = _solve_lbfgs(p, sc, config, mg)
     x = sc.beta * sc.s * y
     res = _rms(sc.s * normal_matvec(p, sc.s * y) - sc.b_hat)
     info = SolveInfo(jnp.asarray(steps, jnp.int32), jax.lax.stop_gradient(res),
