@@ -17,6 +17,12 @@ Two error metrics:
   Jacobian row ``[n_i, (T X_i) x n_i]`` (Low 2004, "Linear least-squares optimization for
   point-to-plane ICP").
 
+With ``estimate_scale`` the live points are also scaled, ``T (s X_i)`` with ``s = exp(sigma)``
+(a similarity, sim(3)): one more Jacobian column ``n_i . (R s X_i)``. A depth map known only up
+to scale (shape from normals, a monocular prior) cannot be fixed by aligning it at a *predicted*
+pose: a scale error and a shift along the optical axis look alike except for the magnification,
+so alternating "rescale, then rigid ICP" stalls; the joint solve lets the object's extent decide.
+
 Robust weights ``w_i`` are the Geman-McClure or TLS weights of :mod:`jmvps.register._robust`
 at ``mu = 1`` / ``mu -> inf`` with the level's inlier bound ``c_l`` (IRLS), times a hard gate
 ``|T X_i - Y_i| <= max_distance_l`` and a normal-compatibility gate. Coarse-to-fine: level ``l``
@@ -72,6 +78,9 @@ class IcpConfig:
         max_rotation_jump: ``POSE_JUMP`` when the estimate rotates further than this from the
             initial guess (radians).
         max_translation_jump: ``POSE_JUMP`` when the camera centre moves further (metres).
+        estimate_scale: also estimate a scale of the live depth (point-to-plane only); the
+            result's ``scale`` multiplies the live depth.
+        max_scale_jump: ``POSE_JUMP`` when ``|log scale|`` exceeds this.
         min_condition: ``DEGENERATE`` when the point-to-plane information matrix's smallest /
             largest eigenvalue (after scaling rotations by the scene depth) is below this.
     """
@@ -92,6 +101,8 @@ class IcpConfig:
     max_rotation_jump: float = 0.35
     max_translation_jump: float = 0.05
     min_condition: float = 1e-6
+    estimate_scale: bool = False
+    max_scale_jump: float = 0.15
 
     def __post_init__(self):
         n = len(self.strides)
@@ -104,6 +115,8 @@ class IcpConfig:
             raise ValueError(f"IcpConfig.metric must be 'point_to_plane' or 'point_to_point', got {self.metric!r}")
         if self.kernel not in ("gm", "tls"):
             raise ValueError(f"IcpConfig.kernel must be 'gm' or 'tls', got {self.kernel!r}")
+        if self.estimate_scale and self.metric != "point_to_plane":
+            raise ValueError("IcpConfig.estimate_scale needs metric='point_to_plane'")
 
 
 class IcpReference(NamedTuple):
@@ -132,6 +145,8 @@ class IcpResult(NamedTuple):
         num_correspondences: ``()`` int32 gated correspondences at the finest level.
         information: ``(6, 6)`` ``J^T W J`` of the point-to-plane residual at the solution
             (left increment of ``T_ref_cam``, ``(v, omega)`` order), metres^-2.
+        scale: ``()`` scale of the live depth (1 unless ``estimate_scale``; on failure in
+            :func:`track`, 1).
     """
 
     T_world_cam: jnp.ndarray
@@ -141,6 +156,7 @@ class IcpResult(NamedTuple):
     rmse: jnp.ndarray
     num_correspondences: jnp.ndarray
     information: jnp.ndarray
+    scale: jnp.ndarray = 1.0
 
 
 def make_reference(depth, K, T_world_ref, normals=None) -> IcpReference:
@@ -250,9 +266,11 @@ def _kernel_weight(kernel, r, c):
     return tls_weight(r, c, 1e8)
 
 
-def _point_to_plane_system(Xr, n, d, w):
+def _point_to_plane_system(Xr, n, d, w, t=None):
     r = jnp.sum(n * d, -1)
     J = jnp.concatenate([n, jnp.cross(Xr, n)], -1)
+    if t is not None:  # scale column: d/dsigma of T (e^sigma X) = R e^sigma X = Xr - t
+        J = jnp.concatenate([J, jnp.sum(n * (Xr - t), -1, keepdims=True)], -1)
     A = jnp.einsum("n,ni,nj->ij", w, J, J)
     g = jnp.einsum("n,ni,n->i", w, J, r)
     return A, g, r
@@ -293,6 +311,8 @@ def icp(depth, K, reference: IcpReference, T_world_cam_init, *, config: IcpConfi
     ref_pack = jnp.concatenate([backproject(ref_depth, K), ref_normals, ref_valid[..., None].astype(dtype)], -1)
 
     T = invert_pose(T_world_ref) @ T_world_cam_init  # T_ref_cam
+    log_s = jnp.zeros((), dtype)
+    nx = 7 if config.estimate_scale else 6
     out = None
     for level, (stride, iters, max_dist, c) in enumerate(
         zip(config.strides, config.iterations, config.max_distances, config.noise_bounds)
@@ -300,25 +320,27 @@ def icp(depth, K, reference: IcpReference, T_world_cam_init, *, config: IcpConfi
         d_l = depth[::stride, ::stride]
         X, live_valid, idx, _ = _select_points(d_l, _level_intrinsics(K, stride), config.max_points)
         n_live = None if normals is None else jnp.asarray(normals, dtype)[::stride, ::stride].reshape(-1, 3)[idx]
-        corr = lambda T_: _correspond(T_, X, n_live, live_valid, K, ref_pack, config, max_dist)
+        corr = lambda T_, ls: _correspond(T_, X * jnp.exp(ls), n_live, live_valid, K, ref_pack, config, max_dist)
 
-        def step(_, T_):
-            Xr, Y, n, d, dist, ok = corr(T_)
+        def step(_, state):
+            T_, ls = state
+            Xr, Y, n, d, dist, ok = corr(T_, ls)
             if config.metric == "point_to_point":
                 w = jnp.where(ok, _kernel_weight(config.kernel, dist, c), 0.0)
                 sol = weighted_procrustes(X, Y, w)
-                return jnp.where(sol.code == 0, sol.T_dst_src, T_)
+                return jnp.where(sol.code == 0, sol.T_dst_src, T_), ls
             rp = jnp.abs(jnp.sum(n * d, -1))
             w = jnp.where(ok, _kernel_weight(config.kernel, rp, c), 0.0)
-            A, g, _ = _point_to_plane_system(Xr, n, d, w)
+            A, g, _ = _point_to_plane_system(Xr, n, d, w, T_[:3, 3] if config.estimate_scale else None)
             lam = config.damping * jnp.trace(A) + 1e-12
-            xi = -jnp.linalg.solve(A + lam * jnp.eye(6, dtype=dtype), g)
+            xi = -jnp.linalg.solve(A + lam * jnp.eye(nx, dtype=dtype), g)
             xi = jnp.where(jnp.all(jnp.isfinite(xi)), xi, 0.0)
-            return se3_exp(xi) @ T_
+            ls_new = ls + xi[6] if config.estimate_scale else ls
+            return se3_exp(xi[:6]) @ T_, ls_new
 
-        T = jax.lax.fori_loop(0, iters, step, T)
+        T, log_s = jax.lax.fori_loop(0, iters, step, (T, log_s))
         if level == len(config.strides) - 1:
-            Xr, _, n, d, dist, ok = corr(T)
+            Xr, _, n, d, dist, ok = corr(T, log_s)
             r = jnp.abs(jnp.sum(n * d, -1)) if config.metric == "point_to_plane" else dist
             inl = ok & (r <= c)
             A, _, _ = _point_to_plane_system(Xr, n, d, jnp.where(ok, 1.0, 0.0))
@@ -333,8 +355,9 @@ def icp(depth, K, reference: IcpReference, T_world_cam_init, *, config: IcpConfi
                 depth_scale=jnp.sum(jnp.where(ok, Xr[:, 2], 0.0)) / jnp.maximum(jnp.sum(ok), 1),
             )
 
-    finite = jnp.all(jnp.isfinite(T))
+    finite = jnp.all(jnp.isfinite(T)) & jnp.isfinite(log_s)
     T = jnp.where(finite, T, invert_pose(T_world_ref) @ T_world_cam_init)
+    log_s = jnp.where(finite, log_s, 0.0)
     # Conditioning of J^T J with the rotation block scaled to metres at the scene depth.
     s = jnp.concatenate([jnp.ones(3, dtype), jnp.full(3, 1.0, dtype) / jnp.maximum(out["depth_scale"], 1e-6)])
     eig = jnp.linalg.eigvalsh(out["A"] * s[:, None] * s[None, :])
@@ -351,9 +374,10 @@ def icp(depth, K, reference: IcpReference, T_world_cam_init, *, config: IcpConfi
         (~finite | (cond < config.min_condition), RegistrationCode.DEGENERATE),
         (out["ratio"] < config.min_inlier_ratio, RegistrationCode.LOW_INLIER_RATIO),
         (out["rmse"] > config.max_rmse, RegistrationCode.HIGH_RESIDUAL),
-        ((rot_jump > config.max_rotation_jump) | (trans_jump > config.max_translation_jump), RegistrationCode.POSE_JUMP),
+        ((rot_jump > config.max_rotation_jump) | (trans_jump > config.max_translation_jump)
+         | (jnp.abs(log_s) > config.max_scale_jump), RegistrationCode.POSE_JUMP),
     )
-    return IcpResult(T_world_cam, T, code, out["ratio"], out["rmse"], out["num_corr"], out["A"])
+    return IcpResult(T_world_cam, T, code, out["ratio"], out["rmse"], out["num_corr"], out["A"], jnp.exp(log_s))
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
@@ -369,4 +393,4 @@ def track(depth, K, reference: IcpReference, T_world_cam_init, *, config: IcpCon
     res = icp(depth, K, reference, T_world_cam_init, config=config, normals=normals)
     ok = res.code == int(RegistrationCode.SUCCESS)
     T_init = jnp.asarray(T_world_cam_init, res.T_world_cam.dtype)
-    return res._replace(T_world_cam=jnp.where(ok, res.T_world_cam, T_init))
+    return res._replace(T_world_cam=jnp.where(ok, res.T_world_cam, T_init), scale=jnp.where(ok, res.scale, 1.0))

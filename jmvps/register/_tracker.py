@@ -53,6 +53,8 @@ class ViewRegistration(NamedTuple):
         T_ref_cam: ``(4, 4)`` float64 relative pose to the reference of the last attempt.
         information: ``(6, 6)`` point-to-plane information of the last attempt.
         features: the :class:`FeatureResult` when features were tried, else None.
+        scale: scale of the live depth found with ``IcpConfig.estimate_scale`` (1 otherwise, and
+            when ``code != SUCCESS``); the registered surface is ``scale * depth``.
     """
 
     T_world_cam: np.ndarray
@@ -63,6 +65,7 @@ class ViewRegistration(NamedTuple):
     T_ref_cam: np.ndarray
     information: np.ndarray
     features: Optional[FeatureResult]
+    scale: float = 1.0
 
 
 def predict_pose(T_world_prev, T_world_prev_nominal=None, T_world_cur_nominal=None):
@@ -150,4 +153,5 @@ def register_view(
         np.asarray(res.T_ref_cam, np.float64),
         np.asarray(res.information, np.float64),
         feat,
+        float(res.scale) if ok else 1.0,
     )

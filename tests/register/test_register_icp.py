@@ -187,3 +187,27 @@ def test_shape_errors(scene):
         icp(D0[:-1], K, ref, T0, config=CFG)
     with pytest.raises(ValueError, match="one entry per level"):
         IcpConfig(strides=(2, 1), iterations=(3,))
+
+
+def test_similarity_icp_recovers_the_scale_of_the_live_depth(scene):
+    """A live depth known only up to scale (x1.04): sim(3) ICP finds 1/1.04 and the true pose;
+    rigid ICP cannot (it trades the scale for a shift along the optical axis)."""
+    _, (T0, T1), (D0, D1) = scene
+    ref = make_reference(D0, K.astype(np.float32), T0.astype(np.float32))
+    init = _perturb(T1, 1.0, 0.002, seed=3).astype(np.float32)
+    cfg = IcpConfig(**{**CFG.__dict__, "estimate_scale": True})
+    res = _track(D1 * 1.04, K.astype(np.float32), ref, init, config=cfg)
+    assert int(res.code) == RegistrationCode.SUCCESS
+    np.testing.assert_allclose(float(res.scale), 1 / 1.04, rtol=2.5e-3)
+    rot, trans = _err(res.T_world_cam, T1)
+    assert rot < 0.15 and trans < 3e-4, (rot, trans)
+    rigid = _track(D1 * 1.04, K.astype(np.float32), ref, init, config=CFG)
+    assert float(rigid.scale) == 1.0
+    assert _err(rigid.T_world_cam, T1)[1] > 5 * trans
+    # exact depth: the scale stays 1 (up to the bias of the bilinear reference lookup on this
+    # 64x48 image, measured 1.6e-3, the same in both cases)
+    same = _track(D1, K.astype(np.float32), ref, init, config=cfg)
+    np.testing.assert_allclose(float(same.scale), 1.0, atol=2.5e-3)
+    np.testing.assert_allclose(float(res.scale) * 1.04, float(same.scale), rtol=2e-4)
+    with pytest.raises(ValueError, match="estimate_scale"):
+        IcpConfig(metric="point_to_point", estimate_scale=True)
