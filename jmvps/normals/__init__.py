@@ -5,6 +5,7 @@ One interface, :func:`estimate_normals`, over three estimators: robust least squ
 network of our own (the default). Light models: :class:`DistantLights`, :class:`NearLights`.
 """
 
+from ._calibrate import IntensityCalibration, calibrate_intensities
 from ._data import ObservationBatch, TrainDataConfig, sample_observations
 from ._dropout import DropoutContext, angle_between, dropout_keep_mask, hash_bits, mc_summary, spread_to_confidence
 from ._estimate import DEFAULT_LS_GATE, DEFAULT_METHOD, METHODS, estimate_normals, estimate_normals_pixels, prepare_pixels
@@ -22,6 +23,7 @@ __all__ = [
     "DEFAULT_METHOD",
     "DistantLights",
     "DropoutContext",
+    "IntensityCalibration",
     "LeastSquaresConfig",
     "METHODS",
     "NearLights",
@@ -33,6 +35,7 @@ __all__ = [
     "TrainDataConfig",
     "WEIGHTS_DIR",
     "angle_between",
+    "calibrate_intensities",
     "check_lights",
     "default_data_config",
     "dropout_keep_mask",

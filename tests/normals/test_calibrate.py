@@ -1,0 +1,70 @@
+"""LED intensity self-calibration (near-field rig) on a simulated Lambertian view."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jmvps import sim
+from jmvps.normals import NearLights, calibrate_intensities, estimate_normals
+
+
+@pytest.fixture(scope="module")
+def lambertian_view():
+    config = sim.SimConfig(image_size=(72, 88), fx=80.0, fy=84.0, cx=45.3, cy=34.1, num_stops=1,
+                           material="lambertian", read_noise=0.0, full_well=1e9)
+    mesh = sim.make_object("blob", seed=3, radius=config.object_radius)
+    cap, gt = sim.simulate_capture(mesh, config, seed=0)
+    e_true = np.asarray(config.ring.led_intensities(config.fired_led_ids), np.float64)
+    return cap, gt.views[0], e_true
+
+
+def _lights(cap, g, e):
+    return NearLights(jnp.asarray(cap.led_positions, jnp.float32), jnp.asarray(e, jnp.float32), cap_mu(cap),
+                      jnp.asarray(g.depth), jnp.asarray(cap.K, jnp.float32), 0.1)
+
+
+def cap_mu(cap):
+    return float(sim.SimConfig().ring.mu)
+
+
+def _angle(a, b, mask):
+    return np.degrees(np.arccos(np.clip(np.sum(a * b, -1), -1, 1)))[mask]
+
+
+def test_recovers_first_harmonic_intensity_error(lambertian_view):
+    cap, g, e_true = lambertian_view
+    L = len(e_true)
+    theta = 2 * np.pi * np.arange(L) / L
+    e0 = e_true * (1 + 0.08 * np.cos(theta - 0.7)) * 3.0  # a tilt-like error and a common scale
+    cal = calibrate_intensities(np.asarray(cap.views[0].images), _lights(cap, g, e0), g.mask)
+    ratio = np.asarray(cal.intensities) / e_true
+    assert np.all(np.isfinite(ratio))
+    assert np.max(np.abs(ratio / np.exp(np.mean(np.log(ratio))) - 1)) < 0.01
+    # the common scale is that of the initial guess (geometric mean kept)
+    np.testing.assert_allclose(np.exp(np.mean(np.log(np.asarray(cal.intensities)))), np.exp(np.mean(np.log(e0))), rtol=1e-4)
+    key = jax.random.PRNGKey(0)
+    images = jnp.asarray(cap.views[0].images)
+    before, _ = estimate_normals(images, _lights(cap, g, e0), jnp.asarray(g.mask), key=key, method="least_squares", K=cap.K)
+    after, _ = estimate_normals(images, cal.lights, jnp.asarray(g.mask), key=key, method="least_squares", K=cap.K)
+    err_before = _angle(np.asarray(before), g.normals, g.mask).mean()
+    err_after = _angle(np.asarray(after), g.normals, g.mask).mean()
+    assert err_after < 0.5 * err_before, (err_before, err_after)
+
+
+def test_exact_intensities_stay(lambertian_view):
+    cap, g, e_true = lambertian_view
+    cal = calibrate_intensities(np.asarray(cap.views[0].images), _lights(cap, g, e_true), g.mask)
+    np.testing.assert_allclose(np.asarray(cal.intensities), e_true, rtol=5e-3)
+    assert float(cal.residual) < 0.05 and int(cal.num_used) > 0
+
+
+def test_bad_input(lambertian_view):
+    cap, g, e_true = lambertian_view
+    images = np.asarray(cap.views[0].images)
+    with pytest.raises(ValueError, match="images must be"):
+        calibrate_intensities(images[:, :10], _lights(cap, g, e_true), g.mask)
+    with pytest.raises(ValueError, match="LEDs"):
+        calibrate_intensities(images, _lights(cap, g, e_true[:7])._replace(positions=jnp.asarray(cap.led_positions[:7])), g.mask)
+    with pytest.raises(ValueError, match="settings"):
+        calibrate_intensities(images, _lights(cap, g, e_true), g.mask, iterations=0)
