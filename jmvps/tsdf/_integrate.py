@@ -53,6 +53,11 @@ def pose_is_rigid(T_world_cam, tol: float = _RIGID_TOL) -> jax.Array:
     return finite & ortho & det & row
 
 
+def _rotate(x, M):
+    """``x @ M`` for ``(..., 3)`` rows, written out (XLA:CPU is slow on tiny matrix products)."""
+    return x[..., 0:1] * M[0] + x[..., 1:2] * M[1] + x[..., 2:3] * M[2]
+
+
 def _camera_from_world(T_world_cam):
     R = T_world_cam[:3, :3]
     t = T_world_cam[:3, 3]
@@ -85,7 +90,7 @@ def _band_candidates(state: TsdfVolume, d, K, T_world_cam):
     R, t = T_world_cam[:3, :3], T_world_cam[:3, 3]
     S = cfg.touch_stride
     d = d[::S, ::S]
-    ray = pixel_rays(K, H, W)[::S, ::S] @ R.T  # (H/S, W/S, 3) world direction per unit depth
+    ray = _rotate(pixel_rays(K, H, W)[::S, ::S], R.T)  # (H/S, W/S, 3) world direction per unit depth
     z0 = jnp.maximum(d - mu, 0.0)[..., None]
     z1 = (d + mu)[..., None]
     q0 = (t + z0 * ray - state.origin) / block_m  # segment ends in block units
@@ -251,7 +256,7 @@ def _integrate_impl(state: TsdfVolume, depth, mask, K, T_world_cam, weight, norm
     if has_weight:
         feats.append(w_img[..., None])
     if normals is not None:
-        feats.append(normals @ T_safe[:3, :3].T)
+        feats.append(_rotate(normals, T_safe[:3, :3].T))
     if colours is not None:
         feats.append(colours)
     feats = jnp.concatenate(feats, -1).reshape(H * W, -1)
@@ -261,8 +266,8 @@ def _integrate_impl(state: TsdfVolume, depth, mask, K, T_world_cam, weight, norm
 
     R_cw, t_cw = _camera_from_world(T_safe)
     vs = state.voxel_size
-    off_cam = ((_local_offsets(B) + 0.5) * vs) @ R_cw.T  # (V, 3)
-    base_cam = (state.origin + coords.astype(jnp.float32) * (B * vs)) @ R_cw.T + t_cw  # (A, 3)
+    off_cam = _rotate((_local_offsets(B) + 0.5) * vs, R_cw.T)  # (V, 3)
+    base_cam = _rotate(state.origin + coords.astype(jnp.float32) * (B * vs), R_cw.T) + t_cw  # (A, 3)
     n_pad = -(-cfg.active // CH) * CH + 2 * CH  # room for the pipeline's look-ahead
     slots = jnp.concatenate([slots, jnp.full((n_pad - cfg.active,), C, jnp.int32)])
     base_cam = jnp.concatenate([base_cam, jnp.zeros((n_pad - cfg.active, 3), jnp.float32)])
@@ -278,23 +283,26 @@ def _integrate_impl(state: TsdfVolume, depth, mask, K, T_world_cam, weight, norm
     # the loop keeps every gather in its own XLA fusion; fused into the arithmetic, a gather
     # makes XLA:CPU emit scalar code, about 5x slower.
     def body(c, carry):
-        pool, pix_next, feats_c, rows_c = carry
+        pool, surface, pix_next, feats_c, rows_c = carry
         feats_next = feats[pix_next]
         rows_new = _update_rows(cfg, rows_c, feats_c, X_of(c)[..., 2], mu, has_weight, frame_weight)
         pool = pool.at[slots_of(c)].set(rows_new, mode="drop")
+        in_band = jnp.any((rows_new[:, 1] > 0) & (rows_new[:, 0] < 1.0), axis=-1)
+        surface = surface.at[slots_of(c)].set(in_band, mode="drop")
         rows_next = jnp.take(pool, slots_of(c + 1), axis=0, mode="clip")
         pix_after = _project(X_of(c + 2), K, H, W)
-        return pool, pix_after, feats_next, rows_next
+        return pool, surface, pix_after, feats_next, rows_next
 
     pool = state.voxels
     carry = (
         pool,
+        state.block_surface,
         _project(X_of(1), K, H, W),
         feats[_project(X_of(0), K, H, W)],
         jnp.take(pool, slots_of(0), axis=0, mode="clip"),
     )
     n_chunks = (n_active + CH - 1) // CH
-    pool = lax.fori_loop(0, n_chunks, body, carry)[0]
+    pool, surface = lax.fori_loop(0, n_chunks, body, carry)[:2]
 
     status = (
         jnp.where(ok, 0, STATUS_BAD_POSE)
@@ -304,6 +312,7 @@ def _integrate_impl(state: TsdfVolume, depth, mask, K, T_world_cam, weight, norm
     ).astype(jnp.int32)
     return state.replace(
         voxels=pool,
+        block_surface=surface,
         num_dropped=state.num_dropped + refused + jnp.maximum(n_touched - cfg.active, 0),
         status=status,
     )

@@ -148,6 +148,9 @@ class TsdfVolume:
         block_index: ``(G**3,)`` int32 pool slot of each block of the grid, -1 if unallocated.
         block_coords: ``(C, 3)`` int32 block coordinates held by each pool slot, -1 if free.
         voxels: ``(C, F, B**3)`` float32 voxel channels.
+        block_surface: ``(C,)`` bool, True for a slot whose block has an observed voxel inside
+            the truncation band (``tsdf < 1``), i.e. one that may hold the surface; kept by
+            ``integrate`` and used by ``render`` to skip the other blocks.
         num_blocks: ``()`` int32 allocated blocks (slots ``[0, num_blocks)`` are in use).
         num_dropped: ``()`` int32 blocks that could not be allocated or processed, all frames.
         status: ``()`` int32 result code of the last ``integrate`` (see ``status_message``).
@@ -159,6 +162,7 @@ class TsdfVolume:
     block_index: jax.Array
     block_coords: jax.Array
     voxels: jax.Array
+    block_surface: jax.Array
     num_blocks: jax.Array
     num_dropped: jax.Array
     status: jax.Array
@@ -235,6 +239,7 @@ def init(bounds, resolution: int = 512, *, config: Optional[TsdfConfig] = None, 
         block_index=jnp.full((config.num_grid_blocks,), -1, jnp.int32),
         block_coords=jnp.full((C, 3), -1, jnp.int32),
         voxels=voxels,
+        block_surface=jnp.zeros((C,), bool),
         num_blocks=jnp.zeros((), jnp.int32),
         num_dropped=jnp.zeros((), jnp.int32),
         status=jnp.zeros((), jnp.int32),

@@ -129,3 +129,16 @@ def test_single_view_mesh_has_no_back_surface():
 def test_extract_mesh_of_an_empty_volume():
     mesh = tsdf.extract_mesh(tsdf.init(BOUNDS, 32))
     assert len(mesh.vertices) == 0 and len(mesh.faces) == 0
+
+
+def test_block_surface_flags_and_no_recompilation(fused_sphere):
+    state, K, (H, W) = fused_sphere
+    # block_surface marks exactly the slots with an observed voxel inside the band (render skips the rest)
+    vox = np.asarray(state.voxels)
+    expected = np.any((vox[:, 1] > 0) & (vox[:, 0] < 1.0), axis=1)
+    np.testing.assert_array_equal(np.asarray(state.block_surface), expected)
+    assert expected[: int(state.num_blocks)].any() and not expected[int(state.num_blocks):].any()
+    tsdf.render(state, K, look_at([0.08, 0.05, 0.02], [0, 0, 0]), (H, W))
+    size = tsdf.render._cache_size()
+    depth, _ = tsdf.render(state, K, look_at([-0.05, 0.08, -0.03], [0, 0, 0]), (H, W))
+    assert tsdf.render._cache_size() == size and np.asarray(depth).max() > 0
