@@ -3,6 +3,6 @@
 from ._config import PipelineConfig
 from ._models import Models, load_models
 from ._run import ReconstructionResult, reconstruct
-from ._session import Session, ViewResult
+from ._session import InvalidViewError, Session, ViewResult
 
-__all__ = ["Models", "PipelineConfig", "ReconstructionResult", "Session", "ViewResult", "load_models", "reconstruct"]
+__all__ = ["InvalidViewError", "Models", "PipelineConfig", "ReconstructionResult", "Session", "ViewResult", "load_models", "reconstruct"]

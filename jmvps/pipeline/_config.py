@@ -6,7 +6,17 @@ import dataclasses
 from typing import Literal
 
 from ..refine import RefineConfig
-from ..register import TrackerConfig
+from ..register import IcpConfig, TrackerConfig
+
+#: Eq. 3 as the pipeline runs it: the prior term scaled by ``prior_scale`` (see
+#: :class:`jmvps.refine.RefineConfig`). Measured on single views of the sculpture (calibrated
+#: near-field normals, 0.7° mean error; prior aligned by :func:`jmvps.depth.align_with_normals`):
+#: median depth error after the best global scale 0.74 / 0.37 / 0.08 / 0.04 mm for
+#: ``prior_scale`` 1 / 0.1 / 0.03 / 0.01 (view 0) and 0.85 / 0.26 / 0.06 / 0.04 mm (view 9);
+#: the prior's low-frequency error survives ``prior_scale = 1``.
+DEFAULT_REFINE = RefineConfig(prior_scale=0.03)
+#: Frame-to-model ICP with a scale for the live depth (shape from normals is known up to scale).
+DEFAULT_TRACKER = TrackerConfig(icp=IcpConfig(estimate_scale=True))
 
 __all__ = ["PipelineConfig"]
 
@@ -27,13 +37,30 @@ class PipelineConfig:
             ~27° against ~0.5° for the near model with the true depth.
         light_iterations: normals ↔ refinement alternations (the near model needs a depth).
         led_mu: LED angular fall-off exponent (cos^mu about the optical axis).
+        calibrate_intensities: near model only: calibrate the LED intensities from each view's
+            images (:func:`jmvps.normals.calibrate_intensities`, initialised from the light
+            estimate) and pool them over the stops (the LEDs are fixed to the camera: a robust
+            mean of ``log e``). Without it the intensities come from the light estimate as seen
+            from the object's centre, which a partial depth map places a few mm off: that biases
+            every normal by ~1-3° (measured on the sculpture, ground-truth lights).
+        photometric_scale: later views: fix the scale of the refined depth by the inverse-square
+            law. The calibrated LEDs keep one absolute intensity scale for the whole capture, so
+            the albedo a view computes at a surface point grows with the square of the distance
+            it assumes; the scale that makes the albedo agree with the previous fused view's at the
+            same points (median ratio over the correspondences at the registered pose) is the depth
+            scale, then a rigid ICP re-registers the rescaled depth. Geometry alone determines
+            this scale poorly: for a 4 cm object at 10 cm a 1 % scale error and a 1 mm shift along
+            the optical axis differ by 0.2 mm at the object's rim (measured: sim(3) ICP leaves
+            1-5 % scale errors). Needs ``calibrate_intensities`` and a fixed exposure.
         normals_method: estimator of :func:`jmvps.normals.estimate_normals` (``"sparse"``,
             ``"cnnps"`` or ``"least_squares"``).
         num_samples: MC-dropout samples S.
         depth_prior: ``"depthnet"`` (the shipped monocular network on the median image) or
             ``"model"`` (no network: the model rendered at the predicted pose, and for the first
             view a fronto-parallel plane at the stand-off; an ablation, not the paper's method).
-        refine: Eq. 3 settings; ``refine_mode`` picks the ablation (``"eq3"``, ``"eq2"``,
+        refine: Eq. 3 settings (default :data:`DEFAULT_REFINE`: the prior term scaled by 0.03,
+            so that the normals decide the shape and the prior its scale and the low-confidence
+            regions; ``RefineConfig()`` is the paper's Eq. 3 exactly); ``refine_mode`` picks the ablation (``"eq3"``, ``"eq2"``,
             ``"constant"``, ``"prior_only"``).
         standoff: distance (metres) from the camera to the object's centre at the first stop,
             used for the metric alignment of the first view (the robot's known stand-off).
@@ -46,7 +73,12 @@ class PipelineConfig:
         realign_with_normals: later views also take the prior's shape from the normals
             (:func:`jmvps.depth.align_with_normals`) and only its scale from the model; else the
             affine fit to the rendered model alone (which is poorly conditioned on a partial overlap).
-        tracker: registration policy (odometry / previous pose / features, failure thresholds).
+        tracker: registration policy (odometry / previous pose / features, failure thresholds);
+            default :data:`DEFAULT_TRACKER` also estimates the scale of the live depth (sim(3)
+            ICP), which is then applied to the fused depth.
+        poses: ``"estimate"`` (registration, the method) or ``"ground_truth"`` (the capture's true
+            poses for the model render and the fusion: an oracle ablation that isolates the
+            per-view depth quality from tracking; needs ground truth).
         drift: ``"none"``, ``"incremental"`` (IBA-like sliding-window pose graph after each view)
             or ``"global"`` (MVR-like pose graph over all views at the end); the final TSDF is
             re-integrated with the corrected poses.
@@ -57,18 +89,21 @@ class PipelineConfig:
     light_model: Literal["near", "distant"] = "near"
     light_iterations: int = 2
     led_mu: float = 1.0
+    calibrate_intensities: bool = True
+    photometric_scale: bool = True
     normals_method: str = "sparse"
     num_samples: int = 10
     depth_prior: Literal["depthnet", "model"] = "depthnet"
-    refine: RefineConfig = RefineConfig()
+    refine: RefineConfig = DEFAULT_REFINE
     refine_mode: Literal["eq3", "eq2", "constant", "prior_only"] = "eq3"
     standoff: float = 0.10
     object_radius: float = 0.04
     tsdf_resolution: int = 512
     tsdf_truncation_voxels: float = 4.0
-    tracker: TrackerConfig = TrackerConfig()
+    tracker: TrackerConfig = DEFAULT_TRACKER
     track_against: Literal["model", "previous"] = "model"
     realign_with_normals: bool = True
+    poses: Literal["estimate", "ground_truth"] = "estimate"
     drift: Literal["none", "incremental", "global"] = "incremental"
     seed: int = 0
 

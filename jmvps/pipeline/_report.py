@@ -119,6 +119,13 @@ def write_outputs(out: Path, session, mesh, gt, gt_by_name, skipped, *, wall_tim
             mesh_al = mesh.copy()
             mesh_al.apply_transform(pe.T_gt_est)
             report["mesh_metrics"] = evaluate_mesh(mesh_al, gt.mesh, gt_views=gt_views, K=session.K)
+            # the same after a similarity alignment of the trajectory: separates the global scale
+            # (set once, by the first view's stand-off) from the shape and pose errors
+            pe_s = metrics.pose_errors(T_est, T_gt, mode="sim3")
+            mesh_s = mesh.copy()
+            mesh_s.apply_transform(pe_s.T_gt_est @ np.diag([pe_s.scale, pe_s.scale, pe_s.scale, 1.0]))
+            report["mesh_metrics_sim3"] = dict(evaluate_mesh(mesh_s, gt.mesh, gt_views=gt_views, K=session.K),
+                                               scale=float(pe_s.scale))
         _plots(out, T_est, T_gt, pe)
     (out / "report.json").write_text(json.dumps(report, indent=1))
     (out / "report.md").write_text(_markdown(report))
@@ -158,9 +165,16 @@ def _markdown(r: dict) -> str:
     lines.append(f"- mesh: {r['mesh']['vertices']} vertices, {r['mesh']['faces']} faces")
     if "mesh_metrics" in r:
         m = r["mesh_metrics"]
-        lines += ["", "## Accuracy against ground truth", "", "| metric | value |", "| --- | --- |"]
+        ms = r.get("mesh_metrics_sim3", {})
+        lines += ["", "## Accuracy against ground truth", "",
+                  "Mesh in the frame of the ground-truth trajectory (rigid alignment of the estimated camera "
+                  "poses; no ground-truth geometry is used), and after a similarity alignment (the global scale "
+                  "comes from the first view's stand-off).", "",
+                  "| metric | rigid | similarity |", "| --- | --- | --- |"]
         for k, v in m.items():
-            lines.append(f"| {k} | {v:.4f} |")
+            lines.append(f"| {k} | {v:.4f} | {ms[k]:.4f} |" if k in ms else f"| {k} | {v:.4f} | |")
+        if "scale" in ms:
+            lines.append(f"| trajectory scale | 1 | {ms['scale']:.4f} |")
     if "pose" in r:
         p = r["pose"]
         lines += ["", f"- pose error: max {p['max_rotation_deg']:.3f}° / {p['max_translation_mm']:.3f} mm, "

@@ -14,7 +14,7 @@ import numpy as np
 from ..io import Capture, GroundTruth, iter_views, read_ground_truth, read_manifest
 from ._config import PipelineConfig
 from ._models import Models, load_models
-from ._session import Session
+from ._session import InvalidViewError, Session
 
 __all__ = ["reconstruct", "ReconstructionResult"]
 
@@ -93,7 +93,7 @@ def reconstruct(capture, out_dir, *, config: PipelineConfig = PipelineConfig(), 
             break
         try:
             res = session.process(view, gt_by_name.get(view.name))
-        except ValueError as e:  # a view with bad content is reported and skipped
+        except InvalidViewError as e:  # a view with bad content is reported and skipped
             skipped.append((view.name, str(e)))
             bar.update(1)
             continue

@@ -2,13 +2,19 @@
 
 Per stop ``t`` (all stages are the library's pure, jitted functions; this loop is plain Python):
 
-1. lights: LCNet on the 8 images, pooled with a robust running mean over the stops so far;
+1. lights: LCNet on the 8 images, pooled with a robust running mean over the stops so far; with
+   the near-field model, LED intensities self-calibrated from the images and pooled over stops
+   (:func:`jmvps.normals.calibrate_intensities`);
 2. normals + confidence ``(N_ps, Λ_ps)``: :func:`jmvps.normals.estimate_normals` (MC dropout);
 3. depth prior on the median image, aligned to metric depth — first view: the robot's stand-off;
    later views: the model (TSDF) rendered at the predicted pose;
-4. refinement, paper Eq. 3 (:func:`jmvps.refine.refine_depth`);
-5. pose: frame-to-model ICP through the robust Procrustes, initialised from odometry, with the
-   feature fallback (:func:`jmvps.register.register_view`); a failed view is reported, not fused;
+4. refinement, paper Eq. 3 (:func:`jmvps.refine.refine_depth`, prior term scaled by
+   ``RefineConfig.prior_scale``), alternating with the normals (the near-field light vectors
+   depend on the depth); the first view's scale is reset to the stand-off;
+5. pose: frame-to-model sim(3) ICP (the refined depth is known up to scale), initialised from
+   odometry, with the feature fallback (:func:`jmvps.register.register_view`); then the depth
+   scale from the inverse-square law (albedo agreement with the previous fused view,
+   ``PipelineConfig.photometric_scale``) and a rigid ICP; a failed view is reported, not fused;
 6. TSDF integration (:func:`jmvps.tsdf.integrate`);
 7. drift: an IBA-like sliding-window pose graph after each view, or an MVR-like global one at the
    end; the final volume is re-integrated with the corrected poses.
@@ -23,6 +29,7 @@ the same mesh.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
@@ -42,7 +49,12 @@ from ..io import CaptureView, ViewGroundTruth
 from ._config import PipelineConfig
 from ._models import Models
 
-__all__ = ["ViewResult", "Session"]
+__all__ = ["ViewResult", "Session", "InvalidViewError"]
+
+
+class InvalidViewError(ValueError):
+    """A view whose content cannot be reconstructed (wrong image or mask shape, empty mask);
+    :func:`jmvps.pipeline.reconstruct` reports and skips it. Other errors are not swallowed."""
 
 _SUCCESS = int(register.RegistrationCode.SUCCESS)
 
@@ -111,6 +123,8 @@ class Session:
         self.led_positions = None if led_positions is None else np.asarray(led_positions, np.float64)
         self._centres: list[np.ndarray] = []  # per-view object centres (camera frame), for the rig estimate
         self._dir_hist: list[np.ndarray] = []
+        self._log_e: list[np.ndarray] = []  # per fused-or-not view calibrated log LED intensities (mean 0)
+        self._e_logmean: Optional[float] = None  # common log intensity scale (first stop)
         self.results: list[ViewResult] = []
         self.integration_poses: list[np.ndarray] = []  # pose each fused view was integrated with
         self.volume: Optional[tsdf.TsdfVolume] = None
@@ -129,11 +143,11 @@ class Session:
         images = np.asarray(view.images, np.float32)
         mask = np.asarray(view.mask, bool)
         if images.ndim != 3 or images.shape[1:] != self.image_size:
-            raise ValueError(f"view {view.name}: images must be (L, {self.image_size[0]}, {self.image_size[1]}), got {images.shape}")
+            raise InvalidViewError(f"view {view.name}: images must be (L, {self.image_size[0]}, {self.image_size[1]}), got {images.shape}")
         if mask.shape != self.image_size:
-            raise ValueError(f"view {view.name}: mask must be {self.image_size}, got {mask.shape}")
+            raise InvalidViewError(f"view {view.name}: mask must be {self.image_size}, got {mask.shape}")
         if not mask.any():
-            raise ValueError(f"view {view.name}: the mask is empty")
+            raise InvalidViewError(f"view {view.name}: the mask is empty")
         timings: dict[str, float] = {}
 
         # 1. lights
@@ -145,6 +159,10 @@ class Session:
         t0 = time.perf_counter()
         median = np.median(images, axis=0)
         T_pred, source0 = self._predict_pose(view)
+        if cfg.poses == "ground_truth":
+            if gt is None:
+                raise ValueError("poses='ground_truth' needs the view's ground truth")
+            T_pred, source0 = np.asarray(gt.T_world_cam, np.float64), "ground_truth"
         model_depth = model_normals = None
         if self.volume is not None:
             model_depth, model_normals = _block(tsdf.render(self.volume, self.K, T_pred.astype(np.float32), self.image_size))
@@ -167,7 +185,7 @@ class Session:
         # depend on the depth): 3 passes bring the ARD from ~0.06 to ~0.011 on the sculpture
         for it in range(max(1, cfg.light_iterations) + (1 if first else 0)):
             t0 = time.perf_counter()
-            light_model, centre = self._light_model(dirs, ints, depth_for_lights, mask)
+            light_model, centre, log_e = self._light_model(dirs, ints, depth_for_lights, mask, images)
             kw = dict(method=cfg.normals_method, K=self.K)
             if cfg.normals_method != "least_squares":
                 kw.update(num_samples=cfg.num_samples, net=self.models.normals)
@@ -181,15 +199,21 @@ class Session:
                     inv_prior, np.asarray(normals), np.asarray(confidence), mask, self.K, self._first_distance(),
                     reference_depth=None if first else model_depth, reference_mask=None if first else valid_model)
             refined = self._refine(prior_depth, normals, confidence, mask)
+            if first and cfg.refine_mode != "prior_only":
+                # Eq. 3 with a small prior weight keeps the shape of the normals but not exactly the
+                # prior's scale: put the object's centre back at the stand-off
+                refined = self._standoff_scale(refined, np.asarray(normals), mask) * refined
             timings["refine"] += time.perf_counter() - t0
             depth_for_lights = refined
+        if log_e is not None:
+            self._log_e.append(log_e)
         if self.led_positions is None and centre is not None:
             self._centres.append(centre)
             self._dir_hist.append(np.asarray(dirs, np.float64))
 
         # 5. registration
         t0 = time.perf_counter()
-        if self.volume is None:
+        if self.volume is None or cfg.poses == "ground_truth":
             T, code, source, inl, rmse = T_pred, _SUCCESS, source0, float("nan"), float("nan")
         else:
             prev = self._prev
@@ -208,6 +232,20 @@ class Session:
             )
             T, code, source = np.asarray(reg.T_world_cam, np.float64), int(reg.code), reg.source
             inl, rmse = float(reg.inlier_ratio), float(reg.rmse)
+            if code == _SUCCESS and reg.scale != 1.0:  # sim(3) tracking: the registered surface
+                refined = (reg.scale * refined).astype(np.float32)
+            if code == _SUCCESS and cfg.photometric_scale and prev.get("albedo") is not None and isinstance(light_model, normals_mod.NearLights):
+                t1 = time.perf_counter()
+                s_ph = self._photometric_scale(images, light_model, np.asarray(normals), mask, refined, T, prev)
+                if s_ph is not None:
+                    refined = (s_ph * refined).astype(np.float32)
+                    icp_rigid = dataclasses.replace(cfg.tracker.icp, estimate_scale=False)
+                    res2 = register.track(refined, self.K, ref, T.astype(np.float32), config=icp_rigid,
+                                          normals=np.asarray(normals, np.float32))
+                    if int(res2.code) == _SUCCESS:
+                        T = np.asarray(res2.T_world_cam, np.float64)
+                        inl, rmse = float(res2.inlier_ratio), float(res2.rmse)
+                timings["photometric_scale"] = time.perf_counter() - t1
         timings["register"] = time.perf_counter() - t0
 
         # 6. fusion
@@ -218,7 +256,11 @@ class Session:
                 self.volume = self._init_volume(refined, mask, T)
             self.volume = self._integrate(self.volume, refined, mask, T, normals)
             self.integration_poses.append(T.copy())
-            self._prev = dict(image=median, depth=refined, mask=mask, T_world_cam=T, nominal=view.T_world_cam_nominal)
+            albedo = None
+            if cfg.photometric_scale and isinstance(light_model, normals_mod.NearLights):
+                albedo = _albedo_map(images, light_model._replace(depth=jnp.asarray(refined)), np.asarray(normals), mask)
+            self._prev = dict(image=median, depth=refined, mask=mask, T_world_cam=T, nominal=view.T_world_cam_nominal,
+                              albedo=albedo, index=t)
         timings["fusion"] = time.perf_counter() - t0
 
         res = ViewResult(view.name, t, T, code, source, fused, refined, np.asarray(prior_depth, np.float32),
@@ -228,7 +270,7 @@ class Session:
 
         # 7. drift (incremental)
         t0 = time.perf_counter()
-        if fused and cfg.drift == "incremental" and t > 0:
+        if fused and cfg.drift == "incremental" and t > 0 and cfg.poses == "estimate":
             self._incremental_drift()
         timings["drift"] = time.perf_counter() - t0
         self._checkpoint(res)
@@ -251,7 +293,7 @@ class Session:
         self.pool = lights_mod.update_pool(self.pool, jnp.asarray(dirs), jnp.asarray(ints))
         return np.asarray(self.pool.directions), np.asarray(self.pool.intensities)
 
-    def _light_model(self, dirs, ints, depth, mask):
+    def _light_model(self, dirs, ints, depth, mask, images=None):
         """Near-field LEDs at known (capture) or estimated positions, lighting the surface ``depth``.
 
         The LED intensities come from the per-view estimate as seen from the object's centre
@@ -262,7 +304,7 @@ class Session:
         """
         cfg = self.config
         if cfg.light_model == "distant":
-            return normals_mod.DistantLights(jnp.asarray(dirs), jnp.asarray(ints)), None
+            return normals_mod.DistantLights(jnp.asarray(dirs), jnp.asarray(ints)), None, None
         d = np.where(mask, depth, 0.0)
         centre = lights_mod.object_centre(d, self.K)
         if self.led_positions is not None:
@@ -274,11 +316,25 @@ class Session:
         v = centre[None] - P
         dist = np.linalg.norm(v, axis=1)
         cos = np.clip(v[:, 2] / dist, 1e-3, 1.0)
-        ref = float(np.median(dist))
+        ref = float(cfg.standoff)  # fixed: one absolute intensity scale over the capture
         e = np.asarray(ints, np.float64) * (dist / ref) ** 2 / cos**cfg.led_mu
         lights = normals_mod.NearLights(jnp.asarray(P, jnp.float32), jnp.asarray(e, jnp.float32), float(cfg.led_mu),
                                         jnp.asarray(d, jnp.float32), jnp.asarray(self.K), ref)
-        return lights, centre
+        log_e = None
+        if cfg.calibrate_intensities and images is not None:
+            cal = normals_mod.calibrate_intensities(jnp.asarray(images), lights, jnp.asarray(mask))
+            log_e = np.log(np.asarray(cal.intensities, np.float64))
+            log_e -= log_e.mean()
+            # the LEDs are rig constants: pool this view's calibration with the earlier stops'
+            hist = np.stack(self._log_e + [log_e])
+            pooled = np.median(hist, 0) if len(hist) >= 3 else hist.mean(0)
+            # one absolute intensity scale for the whole capture (that of the first stop), so that
+            # albedos of different views are comparable (the photometric scale relies on it)
+            if self._e_logmean is None:
+                self._e_logmean = float(np.log(e).mean())
+            e_pooled = np.exp(pooled - pooled.mean() + self._e_logmean)
+            lights = lights._replace(intensities=jnp.asarray(e_pooled, jnp.float32))
+        return lights, centre, log_e
 
     def _predict_pose(self, view):
         if self._prev is None:
@@ -311,6 +367,46 @@ class Session:
         fill = np.median(model_depth[valid_model]) if valid_model.any() else self._first_distance()
         return np.where(valid_model, model_depth, np.where(mask, fill, 0.0)).astype(np.float32), None
 
+    def _photometric_scale(self, images, lights, normals, mask, depth, T, prev, *, max_log=0.1):
+        """Scale ``s`` of ``depth`` (see ``PipelineConfig.photometric_scale``), or None when too
+        few correspondences with the previous fused view exist or the result is implausible."""
+        K = self.K.astype(np.float64)
+        H, W = mask.shape
+        v, u = np.nonzero(mask & (depth > 0))
+        z = depth[v, u].astype(np.float64)
+        X = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 1)
+        T_prev_cam = np.linalg.inv(np.asarray(prev["T_world_cam"], np.float64)) @ np.asarray(T, np.float64)
+        Xp = X @ T_prev_cam[:3, :3].T + T_prev_cam[:3, 3]
+        ok = Xp[:, 2] > 1e-6
+        up = np.round(K[0, 0] * Xp[:, 0] / np.where(ok, Xp[:, 2], 1) + K[0, 2]).astype(int)
+        vp = np.round(K[1, 1] * Xp[:, 1] / np.where(ok, Xp[:, 2], 1) + K[1, 2]).astype(int)
+        ok &= (up >= 0) & (up < W) & (vp >= 0) & (vp < H)
+        up, vp = np.where(ok, up, 0), np.where(ok, vp, 0)
+        dprev = prev["depth"][vp, up]
+        rho_prev = prev["albedo"][vp, up]
+        ok &= prev["mask"][vp, up] & (dprev > 0) & (np.abs(dprev - Xp[:, 2]) < 0.003) & (rho_prev > 0)
+        if ok.sum() < 200:
+            return None
+
+        def log_ratio(scale):
+            rho = _albedo_map(images, lights._replace(depth=jnp.asarray(scale * depth)), normals, mask)[v, u]
+            good = ok & (rho > 0)
+            return float(np.median(np.log(rho[good] / rho_prev[good]))) if good.sum() >= 200 else np.nan
+
+        f0, f1 = log_ratio(1.0), log_ratio(1.02)
+        slope = (f1 - f0) / np.log(1.02)
+        if not (np.isfinite(f0) and np.isfinite(slope) and slope > 0.5):
+            return None
+        log_s = -f0 / slope
+        return float(np.exp(log_s)) if abs(log_s) <= max_log else None
+
+    def _standoff_scale(self, depth, normals, mask):
+        """Factor putting the object's centre (nearest point to the normal lines) of ``depth`` at
+        the stand-off distance."""
+        centre = lights_mod.object_centre(np.where(mask, depth, 0.0), self.K, normals)
+        dist = float(np.linalg.norm(centre))
+        return self._first_distance() / dist if np.isfinite(dist) and dist > 0 else 1.0
+
     def _first_distance(self):
         return float(self.config.standoff)
 
@@ -337,7 +433,7 @@ class Session:
                                      jnp.asarray(T, jnp.float32), normals=jnp.asarray(normals)))
 
     def _incremental_drift(self):
-        cfg_pairs = posegraph.PairConfig(icp=self.config.tracker.icp)
+        cfg_pairs = posegraph.PairConfig(icp=dataclasses.replace(self.config.tracker.icp, estimate_scale=False))
         good = [r.index for r in self.results if r.fused]
         if len(good) < 2:
             return
@@ -352,7 +448,7 @@ class Session:
         new, _ = posegraph.pairwise_constraints(depths, self.K, T, cand, normals=normals, config=cfg_pairs)
         if len(new.i) == 0:
             return
-        self._edges = new if self._edges is None else _concat_edges(self._edges, new)
+        self._edges = posegraph.concat_edges(self._edges, new)
         sub = posegraph.incremental_pose_graph(T, self._edges)
         Tn = np.asarray(sub.T_world_cam, np.float64)
         self.results = [r._replace(T_world_cam=Tn[i]) for i, r in enumerate(self.results)]
@@ -371,7 +467,7 @@ class Session:
         if self.volume is None:
             raise RuntimeError("no view was fused; nothing to mesh")
         fused = [r for r in self.results if r.fused]
-        if drift == "global" and len(fused) > 2:
+        if drift == "global" and len(fused) > 2 and self.config.poses == "estimate":
             T = np.stack([r.T_world_cam for r in self.results])
             codes = np.asarray([r.code for r in self.results])
             depths = np.stack([r.depth for r in self.results])
@@ -400,7 +496,10 @@ class Session:
         d = self.checkpoint_dir
         arrays = dict(depth=res.depth, prior_depth=res.prior_depth, normals=res.normals, confidence=res.confidence,
                       light_directions=res.light_directions, light_intensities=res.light_intensities,
-                      centre=self._centres[res.index] if res.index < len(self._centres) else np.full(3, np.nan))
+                      centre=self._centres[res.index] if res.index < len(self._centres) else np.full(3, np.nan),
+                      log_e=self._log_e[res.index] if res.index < len(self._log_e) else np.full(len(res.light_intensities), np.nan),
+                      albedo=(self._prev["albedo"] if self._prev is not None and self._prev.get("index") == res.index
+                              and self._prev.get("albedo") is not None else np.zeros((0,), np.float32)))
         _atomic_npz(d / "views" / f"{res.index:03d}.npz", arrays)
         state = dict(
             version=1,
@@ -413,6 +512,7 @@ class Session:
             prev=None if self._prev is None else dict(index=max(r.index for r in self.results if r.fused),
                                                       nominal=None if self._prev["nominal"] is None else np.asarray(self._prev["nominal"]).tolist()),
             edges=None if self._edges is None else {k: np.asarray(v).tolist() for k, v in self._edges._asdict().items()},
+            e_logmean=self._e_logmean,
         )
         _atomic_write(d / "session.json", json.dumps(state))
 
@@ -437,6 +537,8 @@ class Session:
             s.results.append(ViewResult(v["name"], v["index"], np.asarray(v["T_world_cam"]), v["code"], v["source"], v["fused"],
                                         a["depth"], a["prior_depth"], a["normals"], a["confidence"], a["light_directions"],
                                         a["light_intensities"], _unnum(v["inlier_ratio"]), _unnum(v["rmse"]), v["timings"]))
+            if "log_e" in a and np.all(np.isfinite(a["log_e"])):
+                s._log_e.append(a["log_e"])
             if s.led_positions is None and np.all(np.isfinite(a["centre"])):
                 s._centres.append(a["centre"])
                 s._dir_hist.append(np.asarray(a["light_directions"], np.float64))
@@ -455,16 +557,36 @@ class Session:
             if views is not None:
                 image = np.median(np.asarray(views[r.index].images, np.float32), axis=0)
             nominal = state["prev"]["nominal"]
+            with np.load(d / "views" / f"{r.index:03d}.npz") as z:
+                albedo = z["albedo"] if "albedo" in z.files and z["albedo"].size else None
             s._prev = dict(image=image, depth=r.depth, mask=r.depth > 0, T_world_cam=r.T_world_cam,
-                           nominal=None if nominal is None else np.asarray(nominal))
+                           nominal=None if nominal is None else np.asarray(nominal), albedo=albedo, index=r.index)
+        s._e_logmean = state.get("e_logmean")
         if state["edges"] is not None:
             e = state["edges"]
             s._edges = posegraph.PoseGraphEdges(**{k: np.asarray(v) for k, v in e.items()})
         return s
 
 
-def _concat_edges(a, b):
-    return posegraph.PoseGraphEdges(*[np.concatenate([np.asarray(x), np.asarray(y)]) for x, y in zip(a, b)])
+def _albedo_map(images, lights, normals, mask, *, min_shading: float = 0.2, dark: float = 0.05):
+    """Per-pixel Lambertian albedo ``|b|`` of the least-squares ``I_k = e_k(x) l_k(x) . b`` over the
+    observations that are lit (``n . l_k > min_shading`` for the given normals) and bright; 0 where
+    fewer than 3 (host numpy). The magnitude of ``b`` is insensitive to a first-harmonic error of
+    the LED intensities (that tilts ``b``), unlike a per-LED ratio."""
+    d, gain = (np.asarray(a, np.float64) for a in normals_mod.pixel_lights(lights, mask.shape))
+    shade = np.einsum("hwlc,hwc->hwl", d, np.asarray(normals, np.float64))
+    obs = np.moveaxis(np.asarray(images, np.float64), 0, -1)
+    ok = (shade > min_shading) & (obs >= dark * obs.max(-1, keepdims=True)) & mask[..., None]
+    w = ok.astype(np.float64)
+    A = gain[..., None] * d
+    M = np.einsum("hwl,hwli,hwlj->hwij", w, A, A)
+    r = np.einsum("hwl,hwli,hwl->hwi", w, A, obs)
+    good = ok.sum(-1) >= 3
+    M[~good] = np.eye(3)
+    with np.errstate(all="ignore"):
+        b = np.linalg.solve(M + 1e-12 * np.trace(M, axis1=-2, axis2=-1)[..., None, None] * np.eye(3), r[..., None])[..., 0]
+    rho = np.linalg.norm(b, axis=-1)
+    return np.where(good & np.isfinite(rho), rho, 0.0).astype(np.float32)
 
 
 def _num(x):

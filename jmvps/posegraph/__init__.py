@@ -12,7 +12,7 @@ from ._graph import (
     optimize_pose_graph,
 )
 from ._pairs import PairConfig, pairwise_constraints, select_pairs
-from ._sequence import SequenceConfig, SequenceResult, global_refinement, track_sequence
+from ._sequence import SequenceConfig, SequenceResult, concat_edges, global_refinement, track_sequence
 
 __all__ = [
     "PairConfig",
@@ -21,6 +21,7 @@ __all__ = [
     "PoseGraphResult",
     "SequenceConfig",
     "SequenceResult",
+    "concat_edges",
     "edge_residuals",
     "global_refinement",
     "incremental_pose_graph",

@@ -21,7 +21,7 @@ from jmvps.register import RegistrationCode, TrackerConfig, make_reference, regi
 from ._graph import PoseGraphConfig, PoseGraphEdges, incremental_pose_graph, make_edges, optimize_pose_graph
 from ._pairs import PairConfig, pairwise_constraints, select_pairs
 
-__all__ = ["SequenceConfig", "SequenceResult", "track_sequence", "global_refinement"]
+__all__ = ["SequenceConfig", "SequenceResult", "concat_edges", "track_sequence", "global_refinement"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,7 +58,8 @@ class SequenceResult(NamedTuple):
     edges: Optional[PoseGraphEdges]
 
 
-def _concat(a: Optional[PoseGraphEdges], b: PoseGraphEdges) -> PoseGraphEdges:
+def concat_edges(a: Optional[PoseGraphEdges], b: PoseGraphEdges) -> PoseGraphEdges:
+    """The edges of ``a`` (None: none) followed by those of ``b``."""
     if a is None:
         return b
     return make_edges(
@@ -131,7 +132,7 @@ def track_sequence(
             cand = good[cand[cand[:, 1] == len(good) - 1]]
             new, _ = pairwise_constraints(depths, K, T, cand, normals=normals, config=config.pairs)
             if len(new.i):
-                edges = _concat(edges, new)
+                edges = concat_edges(edges, new)
                 sub = incremental_pose_graph(T[: t + 1], edges, config=config.graph)
                 T[: t + 1] = np.asarray(sub.T_world_cam, np.float64)
     return SequenceResult(T, codes, sources, edges)
