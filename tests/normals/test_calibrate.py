@@ -19,13 +19,12 @@ def lambertian_view():
     return cap, gt.views[0], e_true
 
 
+MU = float(sim.LedRing().mu)  # the fixture's ring is the default one
+
+
 def _lights(cap, g, e):
-    return NearLights(jnp.asarray(cap.led_positions, jnp.float32), jnp.asarray(e, jnp.float32), cap_mu(cap),
+    return NearLights(jnp.asarray(cap.led_positions, jnp.float32), jnp.asarray(e, jnp.float32), MU,
                       jnp.asarray(g.depth), jnp.asarray(cap.K, jnp.float32), 0.1)
-
-
-def cap_mu(cap):
-    return float(sim.SimConfig().ring.mu)
 
 
 def _angle(a, b, mask):
