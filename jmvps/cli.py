@@ -244,8 +244,10 @@ def _add_reconstruct(subparsers) -> None:
     parser.add_argument("--samples", metavar="S", type=_count(1), default=10, help="MC-dropout samples (default: 10)")
     parser.add_argument("--refine", choices=("eq3", "eq2", "constant", "prior_only"), default="eq3",
                         help="depth refinement (default: eq3, the paper's Eq. 3)")
-    parser.add_argument("--drift", choices=("none", "incremental", "global"), default="incremental",
-                        help="pose drift correction (default: incremental, IBA-like)")
+    parser.add_argument("--drift", choices=("none", "incremental", "global", "incremental+global"),
+                        default="incremental+global",
+                        help="pose drift correction: IBA-like after each view, MVR-like over all views at the "
+                             "end, or both (default: incremental+global)")
     parser.add_argument("--resolution", metavar="R", type=_count(16), default=512, help="TSDF voxels along the object's bounding box (default: 512)")
     parser.add_argument("--max-views", metavar="N", type=_count(1), default=None, help="stop after N views (resume later)")
     parser.add_argument("--resume", action="store_true", help="continue an interrupted run from DIR/checkpoint")

@@ -79,9 +79,18 @@ class PipelineConfig:
         poses: ``"estimate"`` (registration, the method) or ``"ground_truth"`` (the capture's true
             poses for the model render and the fusion: an oracle ablation that isolates the
             per-view depth quality from tracking; needs ground truth).
-        drift: ``"none"``, ``"incremental"`` (IBA-like sliding-window pose graph after each view)
-            or ``"global"`` (MVR-like pose graph over all views at the end); the final TSDF is
-            re-integrated with the corrected poses.
+        drift: ``"none"``, ``"incremental"`` (IBA-like sliding-window pose graph after each view),
+            ``"global"`` (MVR-like correction over all views at the end) or
+            ``"incremental+global"`` (both); the final TSDF is re-integrated with the corrected
+            poses. The global correction is a pose graph over all overlapping pairs (neighbours and
+            loop closures) followed by ``model_rounds`` rounds of re-registering every view to the
+            model fused from all views.
+        model_rounds: global correction only: rounds of frame-to-whole-model re-registration after
+            the pose graph. Pairwise constraints between two refined depth maps carry each map's own
+            low-frequency shape error (measured on the default sculpture: 0.3-0.6° per pair even
+            with oracle depth scales); the whole model averages those errors, so re-registering
+            each view to it makes the views agree with each other (measured on the default
+            capture: F-score 0.54 after the pose graph, 0.66 after 3 rounds). View 0 stays fixed.
         seed: PRNG seed (MC dropout); same inputs and seed give the same mesh.
     """
 
@@ -104,8 +113,16 @@ class PipelineConfig:
     track_against: Literal["model", "previous"] = "model"
     realign_with_normals: bool = True
     poses: Literal["estimate", "ground_truth"] = "estimate"
-    drift: Literal["none", "incremental", "global"] = "incremental"
+    drift: Literal["none", "incremental", "global", "incremental+global"] = "incremental"
+    model_rounds: int = 3
     seed: int = 0
+
+    def __post_init__(self):
+        drifts = ("none", "incremental", "global", "incremental+global")
+        if self.drift not in drifts:
+            raise ValueError(f"PipelineConfig.drift must be one of {drifts}, got {self.drift!r}")
+        if not (isinstance(self.model_rounds, int) and self.model_rounds >= 0):
+            raise ValueError(f"PipelineConfig.model_rounds must be an int >= 0, got {self.model_rounds!r}")
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)

@@ -16,8 +16,10 @@ Per stop ``t`` (all stages are the library's pure, jitted functions; this loop i
    scale from the inverse-square law (albedo agreement with the previous fused view,
    ``PipelineConfig.photometric_scale``) and a rigid ICP; a failed view is reported, not fused;
 6. TSDF integration (:func:`jmvps.tsdf.integrate`);
-7. drift: an IBA-like sliding-window pose graph after each view, or an MVR-like global one at the
-   end; the final volume is re-integrated with the corrected poses.
+7. drift: an IBA-like sliding-window pose graph after each view, and/or an MVR-like global
+   correction at the end (a pose graph over all overlapping pairs, then rounds of re-registering
+   every view to the model fused from all views); the final volume is re-integrated with the
+   corrected poses.
 
 Checkpoints: after every view the session writes what it needs to resume (per-view refined depth,
 normals, confidence, the pose used for integration, the corrected pose, the light pool, codes) as
@@ -270,7 +272,7 @@ class Session:
 
         # 7. drift (incremental)
         t0 = time.perf_counter()
-        if fused and cfg.drift == "incremental" and t > 0 and cfg.poses == "estimate":
+        if fused and cfg.drift in ("incremental", "incremental+global") and t > 0 and cfg.poses == "estimate":
             self._incremental_drift()
         timings["drift"] = time.perf_counter() - t0
         self._checkpoint(res)
@@ -457,8 +459,11 @@ class Session:
 
     # ------------------------------------------------------------------ end
     def finish(self, *, drift: Optional[str] = None):
-        """Final drift correction (``"global"`` = MVR-like over all views), re-integration with the
-        corrected poses, and marching cubes.
+        """Final drift correction, re-integration with the corrected poses, and marching cubes.
+
+        Args:
+            drift: overrides ``config.drift``; ``"global"`` and ``"incremental+global"`` run the
+                MVR-like correction (:meth:`global_correction`) before meshing.
 
         Returns:
             ``trimesh.Trimesh`` in world metres with vertex normals.
@@ -466,20 +471,58 @@ class Session:
         drift = self.config.drift if drift is None else drift
         if self.volume is None:
             raise RuntimeError("no view was fused; nothing to mesh")
+        volume = self.volume
+        if drift in ("global", "incremental+global"):
+            volume = self.global_correction()
+        elif drift == "incremental":
+            volume = self.reintegrate([r.T_world_cam for r in self.results if r.fused])
+        return tsdf.extract_mesh(volume)
+
+    def global_correction(self, *, model_rounds: Optional[int] = None):
+        """MVR-like offline correction of every fused view's pose, then the re-integrated volume.
+
+        1. a pose graph over all overlapping pairs of fused views (temporal neighbours and loop
+           closures, :func:`jmvps.posegraph.global_refinement`);
+        2. ``model_rounds`` rounds (default ``config.model_rounds``) of: fuse every view at the
+           current poses, then register each view (rigid point-to-plane ICP of its refined depth)
+           to that model rendered at its pose. View 0 is the gauge and stays fixed; a view whose
+           registration fails keeps its pose.
+
+        The corrected poses replace ``results[i].T_world_cam``. With ``poses="ground_truth"`` or
+        fewer than 3 fused views nothing changes (the volume is still re-integrated).
+
+        Returns:
+            the :class:`jmvps.tsdf.TsdfVolume` with every fused view at its corrected pose.
+        """
+        rounds = self.config.model_rounds if model_rounds is None else int(model_rounds)
         fused = [r for r in self.results if r.fused]
-        if drift == "global" and len(fused) > 2 and self.config.poses == "estimate":
+        if len(fused) > 2 and self.config.poses == "estimate":
             T = np.stack([r.T_world_cam for r in self.results])
-            codes = np.asarray([r.code for r in self.results])
+            codes = np.asarray([r.code if r.fused else max(r.code, 1) for r in self.results])
             depths = np.stack([r.depth for r in self.results])
             normals = np.stack([r.normals for r in self.results])
             cfg = posegraph.SequenceConfig(tracker=self.config.tracker)
             Tn, _, _ = posegraph.global_refinement(depths, self.K, T, codes=codes, normals=normals, config=cfg)
             self.results = [r._replace(T_world_cam=np.asarray(Tn[i])) for i, r in enumerate(self.results)]
-            fused = [r for r in self.results if r.fused]
-        volume = self.volume
-        if drift in ("global", "incremental"):
-            volume = self.reintegrate([r.T_world_cam for r in fused])
-        return tsdf.extract_mesh(volume)
+            icp = dataclasses.replace(self.config.tracker.icp, estimate_scale=False)
+            gauge = fused[0].index
+            for _ in range(rounds):
+                volume = self.reintegrate([r.T_world_cam for r in self.results if r.fused])
+                new = []
+                for r in self.results:
+                    if not r.fused or r.index == gauge:
+                        new.append(r)
+                        continue
+                    T0 = np.asarray(r.T_world_cam, np.float32)
+                    md, mn = tsdf.render(volume, self.K, T0, self.image_size)
+                    md = np.asarray(md)
+                    ref = register.make_reference(np.where(np.isfinite(md), md, 0.0).astype(np.float32), self.K, T0,
+                                                  np.asarray(mn, np.float32))
+                    res = register.track(r.depth, self.K, ref, T0, config=icp, normals=np.asarray(r.normals, np.float32))
+                    ok = int(res.code) == _SUCCESS and np.all(np.isfinite(np.asarray(res.T_world_cam)))
+                    new.append(r._replace(T_world_cam=np.asarray(res.T_world_cam, np.float64)) if ok else r)
+                self.results = new
+        return self.reintegrate([r.T_world_cam for r in self.results if r.fused])
 
     def reintegrate(self, poses):
         """A fresh volume with every fused view integrated at ``poses`` (same bounds)."""

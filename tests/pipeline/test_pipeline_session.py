@@ -102,3 +102,46 @@ def test_failed_registration_is_reported_and_not_fused(tiny_capture):
     after = [np.asarray(x) for x in (s.volume.voxels, s.volume.block_index)]
     for a, b in zip(before, after):
         np.testing.assert_array_equal(a, b)
+
+
+def test_global_correction_pulls_a_displaced_view_back(tiny_capture):
+    """The MVR-like correction (pose graph, then re-registration to the whole model) repairs a view
+    whose pose was knocked 1.5 degrees / 1.5 mm off after tracking; view 0 (the gauge) stays put."""
+    capture, gt = tiny_capture
+    cfg = dataclasses.replace(CONFIG, drift="incremental+global", model_rounds=2)
+    s = pipeline.Session(capture.K, capture.image_size, cfg)
+    for v, g in zip(capture.views, gt.views):
+        s.process(v, g)
+    fused = [r.index for r in s.results if r.fused]
+    assert len(fused) >= 4, [r.code for r in s.results]
+
+    def err(T, g):
+        d = np.linalg.inv(g.T_world_cam) @ T
+        return np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1))), np.linalg.norm(d[:3, 3])
+
+    tracked = [err(r.T_world_cam, g) for r, g in zip(s.results, gt.views)]
+    bad = fused[2]
+    T = s.results[bad].T_world_cam.copy()
+    c, s_ = np.cos(np.radians(1.5)), np.sin(np.radians(1.5))
+    T[:3, :3] = T[:3, :3] @ np.array([[1, 0, 0], [0, c, -s_], [0, s_, c]])
+    T[:3, 3] += [0.0015, 0.0, 0.0]
+    s.results[bad] = s.results[bad]._replace(T_world_cam=T)
+    displaced = err(T, gt.views[bad])
+    T0 = s.results[0].T_world_cam.copy()
+    volume = s.global_correction()
+    assert volume is not None
+    np.testing.assert_array_equal(s.results[0].T_world_cam, T0)
+    fixed = err(s.results[bad].T_world_cam, gt.views[bad])
+    assert displaced[0] > 1.0
+    # back to the accuracy tracking had before the knock (within a margin), far below the knock
+    assert fixed[0] < max(0.5, 2 * tracked[bad][0]), (fixed, tracked[bad], displaced)
+    assert fixed[1] < max(0.0008, 2 * tracked[bad][1]), (fixed, tracked[bad], displaced)
+    for r in s.results:
+        assert np.all(np.isfinite(r.T_world_cam))
+
+
+def test_config_rejects_unknown_drift():
+    with pytest.raises(ValueError, match="drift"):
+        pipeline.PipelineConfig(drift="sometimes")
+    with pytest.raises(ValueError, match="model_rounds"):
+        pipeline.PipelineConfig(model_rounds=-1)
