@@ -1,14 +1,20 @@
 """Registration (frame-to-model tracking) time per view on this CPU (issue 7 target: <= 50 ms).
 
 Times the jitted :func:`jmvps.register.track` (default ``IcpConfig``: point-to-plane,
-strides 4/2/1, 10/6/4 iterations, <= 4096 points per level) on 250x250 simulated views of a
-procedural object registered frame to previous frame with an odometry-noised initial guess,
-plus the robust Procrustes (GNC-TLS with pruning) on 500 correspondences with 80% outliers, and
-the robust Procrustes accuracy over outlier rates 0-95% (with and without the pruning).
-Compilation is excluded (one warm-up call); reports the median and the minimum over repeats.
+strides 4/2/1, 10/6/4 iterations, <= 4096 points per level; and the pipeline's
+``IcpConfig(estimate_scale=True)``, sim(3)) on 250x250 simulated views of a procedural object
+registered frame to previous frame with an odometry-noised initial guess, plus the robust
+Procrustes (GNC-TLS with pruning) on 500 correspondences with 80% outliers, and the robust
+Procrustes accuracy over outlier rates 0-95% (with and without the pruning).
+
+Compilation is excluded (one warm-up call). For each tracking config it reports, over the views,
+the median and the minimum of the per-view minima over ``--repeats`` calls, the median and the
+minimum of one single pass over all views (wall clock), and the median and minimum process CPU
+time per call (less sensitive to other processes on a shared machine than the wall clock), with
+the load average before and after.
 
 Usage:
-    nice -n 10 python benchmarks/bench_register.py [--views 12] [--repeats 5]
+    nice -n 10 python benchmarks/bench_register.py [--views 12] [--repeats 5] [--no-sweep]
 
 Prints the figures and writes ``benchmarks/results/bench_register.json``.
 """
@@ -38,13 +44,37 @@ def sim_rotation(rng):
     return Rotation.random(random_state=rng).as_matrix()
 
 
-def _time(fn, repeats):
+def _time(fn, repeats, cpu=None):
+    """Wall-clock seconds of ``repeats`` calls; appends the process CPU seconds to ``cpu``."""
     times = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         jax.block_until_ready(fn())
         times.append(time.perf_counter() - t0)
+        if cpu is not None:
+            cpu.append(time.process_time() - c0)
     return times
+
+
+def _time_track(cases, K, icp_cfg, repeats):
+    """Compile time, then per-view minima, a single pass and CPU times of ``track`` (ms)."""
+    t0 = time.perf_counter()
+    jax.block_until_ready(track(cases[0][0], K, cases[0][1], cases[0][2], config=icp_cfg))
+    compile_s = time.perf_counter() - t0
+    cpu = []
+    per_view = [min(_time(lambda: track(d, K, ref, init, config=icp_cfg), repeats, cpu)) for d, ref, init in cases]
+    single = [t for d, ref, init in cases for t in _time(lambda: track(d, K, ref, init, config=icp_cfg), 1)]
+    ms = lambda x: 1e3 * float(x)
+    return {
+        "compile_s": compile_s,
+        "ms_per_view_min_of_repeats": [ms(t) for t in per_view],
+        "ms_median_of_view_minima": ms(np.median(per_view)),
+        "ms_min_of_view_minima": ms(np.min(per_view)),
+        "ms_median_single_pass": ms(np.median(single)),
+        "ms_min_single_pass": ms(np.min(single)),
+        "cpu_ms_median": ms(np.median(cpu)),
+        "cpu_ms_min": ms(np.min(cpu)),
+    }
 
 
 def main():
@@ -52,6 +82,7 @@ def main():
     ap.add_argument("--views", type=int, default=12)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--trials", type=int, default=20, help="trials per outlier rate of the accuracy sweep")
+    ap.add_argument("--no-sweep", action="store_true", help="skip the robust Procrustes accuracy sweep")
     ap.add_argument("--out", type=pathlib.Path, default=OUT)
     args = ap.parse_args()
 
@@ -69,14 +100,13 @@ def main():
     for t in range(1, len(gt)):
         ref = make_reference(depths[t - 1], K, gt[t - 1].astype(np.float32))
         init = (gt[t - 1] @ np.linalg.inv(nominal[t - 1]) @ nominal[t]).astype(np.float32)
-        cases.append((depths[t], ref, init))
-    t0 = time.perf_counter()
-    jax.block_until_ready(track(cases[0][0], K, cases[0][1], cases[0][2], config=icp_cfg))
-    compile_s = time.perf_counter() - t0
-    per_view = []
-    for depth, ref, init in cases:
-        per_view.append(min(_time(lambda: track(depth, K, ref, init, config=icp_cfg), args.repeats)))
-    all_times = [t for depth, ref, init in cases for t in _time(lambda: track(depth, K, ref, init, config=icp_cfg), 1)]
+        cases.append((depths[t].astype(np.float32), ref, init))
+    load_before = os.getloadavg()
+    timing = {
+        "rigid": _time_track(cases, K, icp_cfg, args.repeats),
+        "sim3": _time_track(cases, K, IcpConfig(estimate_scale=True), args.repeats),
+    }
+    load_after = os.getloadavg()
 
     rng = np.random.default_rng(1)
     x = rng.uniform(-0.04, 0.04, (500, 3)).astype(np.float32)
@@ -90,7 +120,7 @@ def main():
     # Accuracy sweep of the robust Procrustes (issue 7 target: <= 0.1 deg, <= 0.1 mm at <= 80%
     # outliers on 500 correspondences, object radius 4 cm, inlier noise 0.1 mm per axis).
     sweep = {}
-    for prune in (False, True):
+    for prune in (() if args.no_sweep else (False, True)):
         cfg_s = GncConfig(noise_bound=6e-4, prune=prune)
         for frac in (0.0, 0.5, 0.7, 0.8, 0.9, 0.95):
             rots, trans, fails = [], [], 0
@@ -123,20 +153,25 @@ def main():
         "cpu": platform.processor() or platform.machine(),
         "cpu_count": os.cpu_count(),
         "load_average": os.getloadavg(),
+        "load_average_track_before_after": [load_before, load_after],
         "image_size": list(cfg.image_size),
         "icp_config": {k: v for k, v in icp_cfg.__dict__.items()},
-        "track_compile_s": compile_s,
-        "track_ms_per_view_min_of_repeats": [1e3 * t for t in per_view],
-        "track_ms_median_of_view_minima": 1e3 * float(np.median(per_view)),
-        "track_ms_median_single_pass": 1e3 * float(np.median(all_times)),
+        "track_compile_s": timing["rigid"]["compile_s"],
+        "track_ms_per_view_min_of_repeats": timing["rigid"]["ms_per_view_min_of_repeats"],
+        "track_ms_median_of_view_minima": timing["rigid"]["ms_median_of_view_minima"],
+        "track_ms_median_single_pass": timing["rigid"]["ms_median_single_pass"],
+        "track_timing": timing,
         "robust_procrustes_500pts_80pct_outliers_ms_median": 1e3 * float(np.median(gnc_times)),
         "robust_procrustes_ms_min": 1e3 * float(np.min(gnc_times)),
         "target_ms": 50.0,
         "robust_procrustes_accuracy_sweep": sweep,
     }
-    print(f"track (250x250, point-to-plane, 3 levels): median of per-view minima {result['track_ms_median_of_view_minima']:.1f} ms, "
-          f"median single pass {result['track_ms_median_single_pass']:.1f} ms (target 50 ms; compile {compile_s:.1f} s; "
-          f"load average {result['load_average'][0]:.1f} on {os.cpu_count()} cores)")
+    for name, tm in timing.items():
+        print(f"track {name} (250x250, point-to-plane, 3 levels): per-view minima median {tm['ms_median_of_view_minima']:.1f} / "
+              f"min {tm['ms_min_of_view_minima']:.1f} ms, single pass median {tm['ms_median_single_pass']:.1f} / "
+              f"min {tm['ms_min_single_pass']:.1f} ms, CPU per call median {tm['cpu_ms_median']:.1f} / min {tm['cpu_ms_min']:.1f} ms "
+              f"(target 50 ms; compile {tm['compile_s']:.1f} s)")
+    print(f"load average {load_before[0]:.1f} before / {load_after[0]:.1f} after the tracking timings, {os.cpu_count()} cores")
     print(f"robust Procrustes (500 corr., 80% outliers, GNC-TLS + pruning): median {result['robust_procrustes_500pts_80pct_outliers_ms_median']:.1f} ms, "
           f"min {result['robust_procrustes_ms_min']:.1f} ms")
     args.out.parent.mkdir(parents=True, exist_ok=True)

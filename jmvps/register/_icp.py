@@ -29,6 +29,14 @@ at ``mu = 1`` / ``mu -> inf`` with the level's inlier bound ``c_l`` (IRLS), time
 uses every ``stride_l``-th live pixel and its own gate and bound; the reference is always
 sampled at full resolution (bilinear), which keeps the fine-level accuracy sub-pixel.
 Iteration counts are static, so :func:`icp` jits into one fixed-cost program.
+
+Implementation (XLA:CPU, about 3.5x faster than a direct transcription; results equal to float32
+rounding): points are kept as ``(3, N)`` component rows; the reference is packed once per call
+into ``(H W, 4)`` rows ``[z, n]`` with the interpolation-cell check folded into the sign of ``z``
+and the reference point rebuilt from the corner depths; the correspondences are materialised
+(``optimization_barrier``) so that XLA does not re-run the gathers inside each consumer fusion;
+``J^T W J`` and ``J^T W r`` come from one small matrix product; and the point selection uses
+row-wise prefix sums and a binary search instead of ``nonzero`` over the flattened image.
 """
 
 from __future__ import annotations
@@ -40,7 +48,7 @@ from typing import Literal, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jmvps.geometry import backproject, depth_to_normals, invert_pose, pixel_rays, rotation_angle, se3_exp
+from jmvps.geometry import depth_to_normals, invert_pose, rotation_angle, se3_exp
 
 from ._codes import RegistrationCode, first_failure
 from ._procrustes import compose_rt, rotation_from_cross_covariance, weighted_procrustes
@@ -198,66 +206,120 @@ def _level_intrinsics(K, stride: int):
     return S @ K
 
 
-def _lookup(ref_pack, uv, depth_discontinuity):
-    """Bilinear interpolation of the packed reference ``[X, n, valid]`` map at continuous ``uv``."""
-    H, W = ref_pack.shape[:2]
-    u, v = uv[..., 0], uv[..., 1]
+def _reference_table(ref_depth, ref_normals, depth_discontinuity):
+    """Packs the reference into ``(H * W, 4)`` rows ``[z, n]`` for bilinear lookups (once per call).
+
+    The depth of pixel ``(i, j)`` is stored negated when the interpolation
+    cell with top-left corner ``(i, j)`` may not be used: one of its four corners invalid, or the
+    corners further apart in depth than ``depth_discontinuity`` (always on the last row and
+    column). One sign test per correspondence then replaces four corner checks per iteration.
+
+    Returns:
+        ``(table, valid)`` with ``valid`` the ``(H, W)`` reference validity.
+    """
+    H, W = ref_depth.shape
+    valid = (ref_depth > 0) & (jnp.sum(ref_normals * ref_normals, -1) > 0.25)
+    corners = lambda a: (a[:-1, :-1], a[:-1, 1:], a[1:, :-1], a[1:, 1:])
+    v00, v01, v10, v11 = corners(valid)
+    z00, z01, z10, z11 = corners(ref_depth)
+    z_max = jnp.maximum(jnp.maximum(z00, z01), jnp.maximum(z10, z11))
+    z_range = z_max - jnp.minimum(jnp.minimum(z00, z01), jnp.minimum(z10, z11))
+    cell_ok = jnp.pad(v00 & v01 & v10 & v11 & (z_range <= depth_discontinuity), ((0, 1), (0, 1)))
+    z = jnp.where(cell_ok, ref_depth, -ref_depth)  # corner depths are read back as |z|
+    table = jnp.concatenate([z[..., None], ref_normals], -1)
+    return table.reshape(H * W, 4), valid
+
+
+def _lookup(table, K, shape, u, v):
+    """Bilinear interpolation of the reference at continuous pixel ``(u, v)`` (``(N,)`` each).
+
+    The reference point is interpolated as ``sum_c w_c z_c K^-1 [u_c, v_c, 1]`` over the four
+    corners ``c`` (the back-projection is affine in the pixel, so this is computed from the
+    corner depths alone); the normal is the normalised bilinear mean of the corner normals.
+
+    Returns:
+        ``(Y, n, ok)``: ``(3, N)`` interpolated reference points (reference camera frame),
+        ``(3, N)`` unit normals and the ``(N,)`` mask of lookups inside the image on an
+        interpolable cell.
+    """
+    H, W = shape
     finite = jnp.isfinite(u) & jnp.isfinite(v)
     u = jnp.where(finite, u, -10.0)
     v = jnp.where(finite, v, -10.0)
     u0 = jnp.floor(u)
     v0 = jnp.floor(v)
     inside = finite & (u0 >= 0) & (v0 >= 0) & (u0 <= W - 2) & (v0 <= H - 2)
-    iu = jnp.clip(u0, 0, W - 2).astype(jnp.int32)
-    iv = jnp.clip(v0, 0, H - 2).astype(jnp.int32)
-    a = (u - u0)[..., None]
-    b = (v - v0)[..., None]
-    c00, c01 = ref_pack[iv, iu], ref_pack[iv, iu + 1]
-    c10, c11 = ref_pack[iv + 1, iu], ref_pack[iv + 1, iu + 1]
-    corners = jnp.stack([c00, c01, c10, c11], axis=-2)  # (..., 4, 7)
-    ok = inside & jnp.all(corners[..., 6] > 0.5, axis=-1)
-    z = corners[..., 2]
-    ok = ok & (jnp.max(z, -1) - jnp.min(z, -1) <= depth_discontinuity)
-    interp = (1 - a) * (1 - b) * c00 + a * (1 - b) * c01 + (1 - a) * b * c10 + a * b * c11
-    Y = interp[..., :3]
-    n = interp[..., 3:6]
-    n = n / jnp.maximum(jnp.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
-    return Y, n, ok
+    i = jnp.clip(v0, 0, H - 2).astype(jnp.int32) * W + jnp.clip(u0, 0, W - 2).astype(jnp.int32)
+    get = lambda k: table.at[k].get(mode="promise_in_bounds").T  # (4, N); in bounds by the clip
+    c = (get(i), get(i + 1), get(i + W), get(i + W + 1))
+    a, b = u - u0, v - v0
+    w = ((1 - a) * (1 - b), a * (1 - b), (1 - a) * b, a * b)
+    ok = inside & (c[0][0] > 0)
+    wz = [w[k] * jnp.abs(c[k][0]) for k in range(4)]
+    z = wz[0] + wz[1] + wz[2] + wz[3]
+    fx, fy, cx, cy, sk = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
+    y = ((v0 - cy) * z + wz[2] + wz[3]) / fy
+    x = ((u0 - cx) * z + wz[1] + wz[3] - sk * y) / fx
+    n = w[0] * c[0][1:] + w[1] * c[1][1:] + w[2] * c[2][1:] + w[3] * c[3][1:]
+    n = n * jax.lax.rsqrt(jnp.maximum(n[0] * n[0] + n[1] * n[1] + n[2] * n[2], 1e-24))
+    return jnp.stack([x, y, z]), n, ok
 
 
 def _select_points(depth_level, K_level, max_points: int):
-    """Back-projects up to ``max_points`` valid pixels, evenly spread over the valid ones."""
+    """Back-projects up to ``max_points`` valid pixels, evenly spread over the valid ones.
+
+    Keeps the valid pixels of rank ``0, step, 2 step, ...`` (row-major order) with
+    ``step = ceil(n_valid / max_points)``: the ranks come from a row-wise cumulative sum (cheaper
+    on XLA:CPU than one over the flattened image), the kept pixels from a binary search of the
+    ranks.
+
+    Returns:
+        ``(X, ok, idx, n_valid)``: ``(3, max_points)`` camera-frame points (0 where not
+        ``ok``), their mask, flat pixel indices (0 where not ``ok``) and the valid pixel count.
+    """
+    h, w = depth_level.shape
     d = depth_level.reshape(-1)
-    valid = d > 0
-    n_valid = jnp.sum(valid)
+    rows = jnp.cumsum((depth_level > 0).astype(jnp.int32), axis=1)
+    rank = (rows + (jnp.cumsum(rows[:, -1]) - rows[:, -1])[:, None]).reshape(-1)  # inclusive rank
+    n_valid = rank[-1]
     step = jnp.maximum((n_valid + max_points - 1) // max_points, 1)
-    rank = jnp.cumsum(valid) - 1
-    keep = valid & (rank % step == 0)
-    (idx,) = jnp.nonzero(keep, size=max_points, fill_value=0)
-    ok = keep[idx] & (jnp.arange(max_points) < jnp.sum(keep))
-    rays = pixel_rays(K_level, *depth_level.shape).reshape(-1, 3)
-    X = d[idx, None] * rays[idx]
-    return jnp.where(ok[:, None], X, 0.0), ok, idx, n_valid
+    target = jnp.arange(max_points, dtype=jnp.int32) * step + 1
+    ok = target <= n_valid
+    idx = jnp.where(ok, jnp.minimum(jnp.searchsorted(rank, target, side="left"), h * w - 1), 0).astype(jnp.int32)
+    K_level = K_level.astype(d.dtype)
+    fx, fy, cx, cy, sk = K_level[0, 0], K_level[1, 1], K_level[0, 2], K_level[1, 2], K_level[0, 1]
+    y = ((idx // w).astype(d.dtype) - cy) / fy  # same rays as jmvps.geometry.pixel_rays
+    x = ((idx % w).astype(d.dtype) - cx - sk * y) / fx
+    z = d[idx]
+    X = jnp.where(ok[None], jnp.stack([z * x, z * y, z * jnp.ones_like(x)]), 0.0)
+    return X, ok, idx, n_valid
 
 
-def _transform(T, X):
-    return X @ T[:3, :3].T + T[:3, 3]
+def _transform(T, X, s=1.0):
+    """``T (s X)`` for ``(3, N)`` points, written out per component (fuses on XLA:CPU)."""
+    R, t = T[:3, :3], T[:3, 3]
+    return jnp.stack([s * (R[k, 0] * X[0] + R[k, 1] * X[1] + R[k, 2] * X[2]) + t[k] for k in range(3)])
 
 
-def _correspond(T_ref_cam, X, n_live, live_valid, K, ref_pack, config, max_dist):
-    Xr = _transform(T_ref_cam, X)
-    z = Xr[..., 2]
-    zs = jnp.where(z > 1e-6, z, 1.0)
-    uv = jnp.stack([K[0, 0] * Xr[..., 0] / zs + K[0, 2], K[1, 1] * Xr[..., 1] / zs + K[1, 2]], -1)
-    uv = jnp.where((z > 1e-6)[..., None], uv, jnp.nan)
-    Y, n, ok = _lookup(ref_pack, uv, config.depth_discontinuity)
+def _dot3(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _correspond(T_ref_cam, log_s, X, n_live, live_valid, K, table, shape, config, max_dist):
+    Xr = _transform(T_ref_cam, X, jnp.exp(log_s))
+    z = Xr[2]
+    front = z > 1e-6
+    zs = jnp.where(front, z, 1.0)
+    u = jnp.where(front, K[0, 0] * Xr[0] / zs + K[0, 2], jnp.nan)
+    v = jnp.where(front, K[1, 1] * Xr[1] / zs + K[1, 2], jnp.nan)
+    Y, n, ok = _lookup(table, K, shape, u, v)
     d = Xr - Y
-    dist = jnp.sqrt(jnp.sum(d * d, -1) + 1e-30)
+    dist = jnp.sqrt(_dot3(d, d) + 1e-30)
     ok = ok & live_valid & (dist <= max_dist)
     if n_live is not None:
-        cos = jnp.sum((n_live @ T_ref_cam[:3, :3].T) * n, -1)
-        ok = ok & (cos >= jnp.cos(config.max_normal_angle))
-    return Xr, Y, n, d, dist, ok
+        ok = ok & (_dot3(_transform(T_ref_cam.at[:3, 3].set(0.0), n_live), n) >= jnp.cos(config.max_normal_angle))
+    # Materialised once: XLA:CPU would otherwise re-run the lookup inside every consumer fusion.
+    return jax.lax.optimization_barrier((Xr, Y, n, d, dist, ok))
 
 
 def _kernel_weight(kernel, r, c):
@@ -267,13 +329,17 @@ def _kernel_weight(kernel, r, c):
 
 
 def _point_to_plane_system(Xr, n, d, w, t=None):
-    r = jnp.sum(n * d, -1)
-    J = jnp.concatenate([n, jnp.cross(Xr, n)], -1)
+    """``A = J^T W J``, ``g = J^T W r`` and ``r`` of the point-to-plane residual from one
+    ``(k, N) x (N, k)`` product of the stacked ``[J^T; r]`` (``(3, N)`` inputs; ``t`` adds the
+    scale column)."""
+    r = _dot3(n, d)
+    rows = [n[0], n[1], n[2], Xr[1] * n[2] - Xr[2] * n[1], Xr[2] * n[0] - Xr[0] * n[2], Xr[0] * n[1] - Xr[1] * n[0]]
     if t is not None:  # scale column: d/dsigma of T (e^sigma X) = R e^sigma X = Xr - t
-        J = jnp.concatenate([J, jnp.sum(n * (Xr - t), -1, keepdims=True)], -1)
-    A = jnp.einsum("n,ni,nj->ij", w, J, J)
-    g = jnp.einsum("n,ni,n->i", w, J, r)
-    return A, g, r
+        rows.append(_dot3(n, Xr - t[:, None]))
+    M = jax.lax.optimization_barrier(jnp.stack(rows + [r]))
+    B = jnp.einsum("in,jn->ij", M * w, M)
+    nx = len(rows)
+    return B[:nx, :nx], B[:nx, nx], r
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
@@ -306,9 +372,7 @@ def icp(depth, K, reference: IcpReference, T_world_cam_init, *, config: IcpConfi
     K = jnp.asarray(K, dtype)
     T_world_cam_init = _rigidify(jnp.asarray(T_world_cam_init, dtype))
     T_world_ref = _rigidify(jnp.asarray(reference.T_world_ref, dtype))
-    ref_normals = jnp.asarray(reference.normals, dtype)
-    ref_valid = (ref_depth > 0) & (jnp.sum(ref_normals * ref_normals, -1) > 0.25)
-    ref_pack = jnp.concatenate([backproject(ref_depth, K), ref_normals, ref_valid[..., None].astype(dtype)], -1)
+    table, ref_valid = _reference_table(ref_depth, jnp.asarray(reference.normals, dtype), config.depth_discontinuity)
 
     T = invert_pose(T_world_ref) @ T_world_cam_init  # T_ref_cam
     log_s = jnp.zeros((), dtype)
@@ -319,18 +383,17 @@ def icp(depth, K, reference: IcpReference, T_world_cam_init, *, config: IcpConfi
     ):
         d_l = depth[::stride, ::stride]
         X, live_valid, idx, _ = _select_points(d_l, _level_intrinsics(K, stride), config.max_points)
-        n_live = None if normals is None else jnp.asarray(normals, dtype)[::stride, ::stride].reshape(-1, 3)[idx]
-        corr = lambda T_, ls: _correspond(T_, X * jnp.exp(ls), n_live, live_valid, K, ref_pack, config, max_dist)
+        n_live = None if normals is None else jnp.asarray(normals, dtype)[::stride, ::stride].reshape(-1, 3)[idx].T
+        corr = lambda T_, ls: _correspond(T_, ls, X, n_live, live_valid, K, table, depth.shape, config, max_dist)
 
         def step(_, state):
             T_, ls = state
             Xr, Y, n, d, dist, ok = corr(T_, ls)
             if config.metric == "point_to_point":
                 w = jnp.where(ok, _kernel_weight(config.kernel, dist, c), 0.0)
-                sol = weighted_procrustes(X, Y, w)
+                sol = weighted_procrustes(X.T, Y.T, w)
                 return jnp.where(sol.code == 0, sol.T_dst_src, T_), ls
-            rp = jnp.abs(jnp.sum(n * d, -1))
-            w = jnp.where(ok, _kernel_weight(config.kernel, rp, c), 0.0)
+            w = jnp.where(ok, _kernel_weight(config.kernel, jnp.abs(_dot3(n, d)), c), 0.0)
             A, g, _ = _point_to_plane_system(Xr, n, d, w, T_[:3, 3] if config.estimate_scale else None)
             lam = config.damping * jnp.trace(A) + 1e-12
             xi = -jnp.linalg.solve(A + lam * jnp.eye(nx, dtype=dtype), g)
@@ -341,7 +404,7 @@ def icp(depth, K, reference: IcpReference, T_world_cam_init, *, config: IcpConfi
         T, log_s = jax.lax.fori_loop(0, iters, step, (T, log_s))
         if level == len(config.strides) - 1:
             Xr, _, n, d, dist, ok = corr(T, log_s)
-            r = jnp.abs(jnp.sum(n * d, -1)) if config.metric == "point_to_plane" else dist
+            r = jnp.abs(_dot3(n, d)) if config.metric == "point_to_plane" else dist
             inl = ok & (r <= c)
             A, _, _ = _point_to_plane_system(Xr, n, d, jnp.where(ok, 1.0, 0.0))
             num_inl = jnp.sum(inl)
@@ -352,7 +415,7 @@ def icp(depth, K, reference: IcpReference, T_world_cam_init, *, config: IcpConfi
                 ratio=num_inl / jnp.maximum(num_valid, 1),
                 rmse=jnp.sqrt(jnp.sum(jnp.where(inl, r * r, 0.0)) / jnp.maximum(num_inl, 1)),
                 A=A,
-                depth_scale=jnp.sum(jnp.where(ok, Xr[:, 2], 0.0)) / jnp.maximum(jnp.sum(ok), 1),
+                depth_scale=jnp.sum(jnp.where(ok, Xr[2], 0.0)) / jnp.maximum(jnp.sum(ok), 1),
             )
 
     finite = jnp.all(jnp.isfinite(T)) & jnp.isfinite(log_s)

@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 import trimesh
+from tolerances import TOL
 
 from jmvps.geometry import look_at
 from jmvps.register import (
@@ -211,3 +212,40 @@ def test_similarity_icp_recovers_the_scale_of_the_live_depth(scene):
     np.testing.assert_allclose(float(res.scale) * 1.04, float(same.scale), rtol=2e-4)
     with pytest.raises(ValueError, match="estimate_scale"):
         IcpConfig(metric="point_to_point", estimate_scale=True)
+
+
+def test_correspondences_on_a_plane_with_holes_match_a_direct_evaluation():
+    """At the true pose, on a tilted plane with missing reference pixels, the projective
+    association must keep exactly the live points whose bilinear cell has four valid corners,
+    give a zero point-to-plane residual (an interpolated point of a plane lies on it), and the
+    information matrix must be ``sum J^T J`` with ``J = [n, X x n]`` (numpy, float64)."""
+    n_plane = np.array([0.3, -0.2, -1.0]) / np.linalg.norm([0.3, -0.2, -1.0])  # faces the camera
+    d0 = -0.1  # plane n . X = d0 in the reference camera frame (about 10 cm away)
+    v, u = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones((H, W))], -1)
+    t = np.array([0.00037, -0.00021, 0.0004])  # live camera centre in the reference frame (sub-pixel shift)
+    ref_depth = d0 / (rays @ n_plane)
+    ref_depth[np.random.default_rng(0).uniform(size=(H, W)) < 0.08] = 0.0  # holes
+    live_depth = (d0 - n_plane @ t) / (rays @ n_plane)
+    T_ref_cam = np.eye(4)
+    T_ref_cam[:3, 3] = t
+    ref = make_reference(ref_depth.astype(np.float32), K.astype(np.float32), np.eye(4, dtype=np.float32),
+                         normals=np.broadcast_to(n_plane, (H, W, 3)).astype(np.float32))
+    cfg = IcpConfig(strides=(1,), iterations=(0,), max_distances=(0.01,), noise_bounds=(0.001,),
+                    max_points=H * W, min_correspondences=10)
+    res = icp(live_depth.astype(np.float32), K.astype(np.float32), ref, T_ref_cam.astype(np.float32), config=cfg)
+
+    X = (live_depth[..., None] * rays).reshape(-1, 3) + t  # live points in the reference frame
+    uu = K[0, 0] * X[:, 0] / X[:, 2] + K[0, 2]
+    vv = K[1, 1] * X[:, 1] / X[:, 2] + K[1, 2]
+    u0, v0 = np.floor(uu).astype(int), np.floor(vv).astype(int)
+    inside = (u0 >= 0) & (v0 >= 0) & (u0 <= W - 2) & (v0 <= H - 2)
+    u0, v0 = np.clip(u0, 0, W - 2), np.clip(v0, 0, H - 2)
+    corners = np.stack([ref_depth[v0, u0], ref_depth[v0, u0 + 1], ref_depth[v0 + 1, u0], ref_depth[v0 + 1, u0 + 1]], -1)
+    ok = inside & np.all(corners > 0, -1) & (np.ptp(corners, -1) <= cfg.depth_discontinuity)
+    assert 0.5 * H * W < ok.sum() < H * W  # the holes matter
+    assert int(res.num_correspondences) == ok.sum()
+    assert float(res.rmse) < 1e-6 and float(res.inlier_ratio) == pytest.approx(ok.sum() / (H * W))
+    J = np.concatenate([np.broadcast_to(n_plane, X.shape), np.cross(X, n_plane)], -1)[ok]
+    np.testing.assert_allclose(np.asarray(res.information, np.float64), J.T @ J,
+                               **TOL[np.float32])
