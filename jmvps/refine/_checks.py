@@ -40,14 +40,16 @@ def check_image_shapes(name_shape: dict, hw: tuple[int, int] | None = None) -> t
 
 def check_positive_in_mask(x, mask, name: str):
     """Raises if ``x`` is NaN/inf or ``<= 0`` at a mask pixel; returns ``x`` (threaded for error_if)."""
-    bad = jnp.asarray(mask, bool) & ~(jnp.isfinite(x) & (x > 0))
     if is_traced(x, mask):
+        bad = jnp.asarray(mask, bool) & ~(jnp.isfinite(x) & (x > 0))
         return eqx.error_if(x, jnp.any(bad), f"{name} has NaN/inf or non-positive values inside the mask")
-    bad_np = np.asarray(bad)
+    # Concrete inputs: checked with NumPy (one pass, no device dispatches on the per-view path).
+    x_np = np.asarray(x)
+    bad_np = np.asarray(mask, bool) & ~(np.isfinite(x_np) & (x_np > 0))
     if bad_np.any():
         v, u = np.argwhere(bad_np)[0]
         raise ValueError(
             f"{name} has {int(bad_np.sum())} NaN/inf or non-positive values inside the mask "
-            f"(first at (v, u) = ({v}, {u}): {float(np.asarray(x)[v, u])})"
+            f"(first at (v, u) = ({v}, {u}): {float(x_np[v, u])})"
         )
     return x

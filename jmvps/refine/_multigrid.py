@@ -24,6 +24,13 @@ alpha = 1.5`` were the cheapest in a sweep on the benchmark view (CG iterations 
 ``nu = 1``: 17 / 16 / 22 for ``alpha = 1 / 1.5 / 1.8``; ``nu = 2``: 14 / 13 / 16, at ~1.3x the cost
 per cycle; Jacobi alone: 188).
 
+Layout. The V-cycle (and the multigrid CG of :mod:`._solvers`) run on arrays padded with a zero
+border ring (:func:`pad`, :class:`PaddedStencil`): every stencil tap is a plain slice and every
+operation ends in one pad of its interior, which XLA:CPU keeps as a buffer instead of fusing chains
+of stencils into each other (the unpadded form with ``jnp.pad`` of shifted slices compiled to
+per-element bounds checks; with it, same-process A/B on the benchmark view, loaded machine: fast
+path 37.4 -> 22.7 ms CPU median, mask box; ``benchmarks/bench_refine.py``).
+
 Everything is jittable and vmappable; the shapes of the hierarchy are static functions of
 ``(H, W)``. The preconditioner is a fixed linear map (built from ``stop_gradient`` coefficients):
 it changes the iterates, never the solution, so the implicit derivatives stay exact.
@@ -39,7 +46,8 @@ import numpy as np
 
 from ._problem import GridLeastSquares, normal_diagonal
 
-__all__ = ["Stencil", "Hierarchy", "stencil_from_problem", "stencil_matvec", "build_hierarchy", "v_cycle"]
+__all__ = ["Stencil", "PaddedStencil", "Hierarchy", "stencil_from_problem", "stencil_matvec", "build_hierarchy",
+           "pad", "unpad", "pad_stencil", "padded_matvec", "v_cycle", "v_cycle_padded"]
 
 _COARSEST = 8  # coarsen until both sides are <= this, then solve densely
 
@@ -62,16 +70,39 @@ class Stencil(NamedTuple):
     active: jnp.ndarray
 
 
+class PaddedStencil(NamedTuple):
+    """A :class:`Stencil` in the padded layout the V-cycle and the CG iterate in (see
+    :func:`pad`): every field is ``(H + 2, W + 2)`` with a one-pixel border ring.
+
+    Fields:
+        d: diagonal (1 on the border).
+        inv_d: ``1 / d``.
+        e: coupling of ``(v, u)`` with its right neighbour ``(v, u + 1)`` (``oh``; 0 on the last
+            column and on the border), so the left coupling of ``(v, u)`` is ``e[v, u - 1]``.
+        s: coupling of ``(v, u)`` with its lower neighbour ``(v + 1, u)`` (``ov``; 0 on the last
+            row and on the border).
+        active: float 0/1 (0 on the border).
+    """
+
+    d: jnp.ndarray
+    inv_d: jnp.ndarray
+    e: jnp.ndarray
+    s: jnp.ndarray
+    active: jnp.ndarray
+
+
 class Hierarchy(NamedTuple):
     """Galerkin levels (finest first) and the Cholesky factor of the coarsest operator.
 
     Fields:
         levels: tuple of :class:`Stencil`, ``levels[0]`` the fine operator.
         chol: ``(n, n)`` lower Cholesky factor of the dense coarsest operator (``n = H_L W_L``).
+        padded: the same levels as :class:`PaddedStencil` (what :func:`v_cycle` runs on).
     """
 
     levels: tuple
     chol: jnp.ndarray
+    padded: tuple = ()
 
 
 def _neighbour_sum(oh, ov):
@@ -138,18 +169,6 @@ def _coarsen(A: Stencil) -> Stencil:
     return Stencil(d_c, oh_c, ov_c, jnp.where(active_c, m_c, 1.0), active_c)
 
 
-def _prolong(x_c, active):
-    """Copies each coarse value to the active pixels of its 2x2 block."""
-    H, W = active.shape
-    Hc, Wc = x_c.shape
-    x = jnp.broadcast_to(x_c[:, None, :, None], (Hc, 2, Wc, 2)).reshape(2 * Hc, 2 * Wc)[:H, :W]
-    return jnp.where(active, x, 0.0)
-
-
-def _restrict(r, active):
-    return _block_sum(_pad_even(jnp.where(active, r, 0.0), 0.0))
-
-
 def _dense(A: Stencil):
     H, W = A.d.shape
     n = H * W
@@ -168,21 +187,108 @@ def build_hierarchy(A: Stencil) -> Hierarchy:
     while max(levels[-1].d.shape) > _COARSEST:
         levels.append(_coarsen(levels[-1]))
     chol = jnp.linalg.cholesky(_dense(levels[-1]))
-    return Hierarchy(tuple(levels), chol)
+    return Hierarchy(tuple(levels), chol, tuple(pad_stencil(A) for A in levels))
 
 
-def _jacobi(A: Stencil, b, x, sweeps, omega):
+def pad(x):
+    """``(H, W) -> (H + 2, W + 2)``: the padded layout, a zero border ring around the image.
+
+    Why: on XLA:CPU a stencil written with ``jnp.pad`` of shifted slices (``stencil_matvec``)
+    compiles to per-element bounds checks, and chains of such stencils (smoother -> residual ->
+    restriction, prolongation -> smoother) get fused into each other with their taps recomputed;
+    measured on 250x250: 8 chained ``stencil_matvec`` 9.1 ms, 8 chained padded ones 0.57 ms. In
+    the padded layout every tap is a plain slice and each operation ends in one ``pad`` of its
+    interior, which XLA keeps as a materialised buffer.
+    """
+    return jnp.pad(x, 1)
+
+
+def unpad(x):
+    """Inverse of :func:`pad`."""
+    return x[1:-1, 1:-1]
+
+
+def pad_stencil(A: Stencil) -> PaddedStencil:
+    """The padded layout of ``A`` (see :class:`PaddedStencil`)."""
+    d = jnp.pad(A.d, 1, constant_values=1.0)
+    return PaddedStencil(d, 1.0 / d, jnp.pad(A.oh, ((1, 1), (1, 2))), jnp.pad(A.ov, ((1, 2), (1, 1))),
+                         pad(A.active.astype(A.d.dtype)))
+
+
+_I = slice(1, -1)
+
+
+def _apply_interior(A: PaddedStencil, xp):
+    """Interior ``(H, W)`` of ``A x`` for a padded ``xp`` (zero border)."""
+    return (A.d[_I, _I] * xp[_I, _I] + A.e[_I, _I] * xp[_I, 2:] + A.e[_I, :-2] * xp[_I, :-2]
+            + A.s[_I, _I] * xp[2:, _I] + A.s[:-2, _I] * xp[:-2, _I])
+
+
+def padded_matvec(A: PaddedStencil, xp):
+    """``A x`` in the padded layout (zero border in, zero border out)."""
+    return pad(_apply_interior(A, xp))
+
+
+def _jacobi(A: PaddedStencil, b, x, sweeps, omega):
     for _ in range(sweeps):
         # Written with a division at the root, on purpose: XLA:CPU then stores the sweep's result
         # instead of fusing it (a cheap elementwise expression) into every tap of the next stencil
         # and into the prolongation above it, which nests over the levels (measured: one fused
         # up-sweep of ~10 ms per V-cycle on 250x250; jax.lax.optimization_barrier is dropped on CPU).
-        x = (A.d * x + omega * (b - stencil_matvec(A, x))) / A.d
+        d = A.d[_I, _I]
+        x = pad((d * x[_I, _I] + omega * (b[_I, _I] - _apply_interior(A, x))) / d)
     return x
+
+
+def _restrict_padded(A: PaddedStencil, b, x, shape_c):
+    """Padded coarse residual ``P^T (b - A x)`` (2x2 block sums over the active pixels)."""
+    Hc, Wc = shape_c
+    r = pad(A.active[_I, _I] * (b[_I, _I] - _apply_interior(A, x)))
+    r = r[1:1 + 2 * Hc, 1:1 + 2 * Wc]  # odd sides: the extra row/column is the zero border
+    return pad(r[0::2, 0::2] + r[1::2, 0::2] + r[0::2, 1::2] + r[1::2, 1::2])
+
+
+def _prolong_padded(A: PaddedStencil, x, ep_c, alpha):
+    """``x + alpha P e_c`` in the padded layout (``x``, result: fine padded; ``ep_c``: coarse padded).
+
+    Fine padded index ``I = i + 1`` takes coarse padded index ``(I + 1) // 2 = i // 2 + 1``: the
+    coarse padded array repeated 2x2 and shifted by one, so no pad is needed (the border has
+    ``active = 0``, hence stays 0).
+    """
+    Hp, Wp = A.d.shape
+    Hcp, Wcp = ep_c.shape
+    e = jnp.broadcast_to(ep_c[:, None, :, None], (Hcp, 2, Wcp, 2)).reshape(2 * Hcp, 2 * Wcp)[1:Hp + 1, 1:Wp + 1]
+    # Division at the root again (see _jacobi): the prolonged sum is stored once instead of being
+    # recomputed, with its 2x2 index arithmetic, at each of the five taps of the next stencil.
+    return (A.d * x + (alpha * A.active * A.d) * e) / A.d
+
+
+def _v_cycle_padded(h: Hierarchy, b, sweeps, omega, alpha, level):
+    A = h.padded[level]
+    if level == len(h.padded) - 1:
+        y = jax.scipy.linalg.cho_solve((h.chol, True), unpad(b).ravel())
+        return pad(y.reshape(A.d.shape[0] - 2, A.d.shape[1] - 2))
+    x = b * (omega * A.inv_d)  # border: b = 0
+    x = _jacobi(A, b, x, sweeps - 1, omega)
+    Ac = h.padded[level + 1]
+    r_c = _restrict_padded(A, b, x, (Ac.d.shape[0] - 2, Ac.d.shape[1] - 2))
+    e_c = _v_cycle_padded(h, r_c, sweeps, omega, alpha, level + 1)
+    x = _prolong_padded(A, x, e_c, alpha)
+    return _jacobi(A, b, x, sweeps, omega)
+
+
+def v_cycle_padded(h: Hierarchy, b, *, sweeps: int = 1, omega: float = 0.8, alpha: float = 1.5):
+    """:func:`v_cycle` in the padded layout: ``b`` and the result are ``(H + 2, W + 2)`` with a
+    zero border (see :func:`pad`)."""
+    return _v_cycle_padded(h, b, sweeps, omega, alpha, 0)
 
 
 def v_cycle(h: Hierarchy, b, *, sweeps: int = 1, omega: float = 0.8, alpha: float = 1.5, level: int = 0):
     """One symmetric V-cycle from a zero initial guess: ``x ~ A^-1 b`` (a fixed SPD linear map).
+
+    ``nu = sweeps`` damped-Jacobi sweeps, restriction of the residual to the active 2x2 block
+    sums, the coarse cycle, the over-corrected prolongation ``x + alpha P e_c``, ``nu`` sweeps
+    again (computed in the padded layout, :func:`pad`).
 
     Args:
         h: the hierarchy.
@@ -194,16 +300,4 @@ def v_cycle(h: Hierarchy, b, *, sweeps: int = 1, omega: float = 0.8, alpha: floa
     Returns:
         ``(H, W)`` approximate solution.
     """
-    A = h.levels[level]
-    if level == len(h.levels) - 1:
-        y = jax.scipy.linalg.cho_solve((h.chol, True), b.ravel())
-        return y.reshape(b.shape)
-    x = b * (omega / A.d)
-    x = _jacobi(A, b, x, sweeps - 1, omega)
-    r = b - stencil_matvec(A, x)
-    r_c = _restrict(r, A.active)
-    e_c = v_cycle(h, r_c, sweeps=sweeps, omega=omega, alpha=alpha, level=level + 1)
-    # Division at the root again (see _jacobi): the prolonged sum is stored once instead of being
-    # recomputed, with its 2x2 index arithmetic, at each of the five taps of the next stencil.
-    x = (A.d * x + (alpha * A.d) * _prolong(e_c, A.active)) / A.d
-    return _jacobi(A, b, x, sweeps, omega)
+    return unpad(_v_cycle_padded(h, pad(b), sweeps, omega, alpha, level))

@@ -37,7 +37,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..geometry import normals_to_log_depth_gradients, pixel_rays, safe_normalize
 from ._checks import check_image_shapes, check_positive_in_mask, is_traced
 from ._problem import GridLeastSquares
 from ._solvers import SolveInfo, SolverConfig, solve_grid_least_squares
@@ -119,7 +118,7 @@ def _validate(depth_prior, normals, mask, K, extra=None):
     if jnp.shape(K) != (3, 3):
         raise ValueError(f"K must have shape (3, 3), got {jnp.shape(K)}")
     if not is_traced(depth_prior, mask):
-        check_positive_in_mask(jnp.asarray(depth_prior), jnp.asarray(mask).astype(bool), "depth_prior")
+        check_positive_in_mask(depth_prior, mask, "depth_prior")
 
 
 def _prepare(depth_prior, normals, mask, K):
@@ -141,19 +140,39 @@ def _smoothstep(t):
 
 
 def _normal_gradients(normals, mask, K, config: RefineConfig):
-    """Unit normals' log-depth gradients and a [0, 1] usability weight (grazing ramp x validity)."""
-    finite = jnp.all(jnp.isfinite(normals), axis=-1)
-    n = jnp.where(finite[..., None], normals, 0.0)
-    norm = jnp.sqrt(jnp.sum(n * n, axis=-1))
-    n = safe_normalize(n)
+    """Unit normals' log-depth gradients and a [0, 1] usability weight (grazing ramp x validity).
+
+    The same relation as :func:`jmvps.geometry.normals_to_log_depth_gradients` (and the same
+    renormalisation as :func:`jmvps.geometry.safe_normalize`), written on the three ``(H, W)``
+    channels instead of ``(H, W, 3)`` arrays: XLA:CPU runs reductions and stacks over a minor axis
+    of size 3 element by element (measured on 250x250: ~3 ms against ~0.3 ms; this runs once per
+    refinement, inside the fast path's budget).
+
+    Returns:
+        ``((gu, gv), usable, weight)``: ``(H, W)`` ``d zeta/du``, ``d zeta/dv`` (0 where not usable),
+        the bool usability and the weight.
+    """
+    nx, ny, nz = normals[..., 0], normals[..., 1], normals[..., 2]
+    finite = jnp.isfinite(nx) & jnp.isfinite(ny) & jnp.isfinite(nz)
+    nx, ny, nz = (jnp.where(finite, c, 0.0) for c in (nx, ny, nz))
+    sq = nx * nx + ny * ny + nz * nz
+    ok = sq > 1e-24  # safe_normalize's threshold (eps = 1e-12)
+    inv = jnp.where(ok, jax.lax.rsqrt(jnp.where(ok, sq, 1.0)), 0.0)
+    nx, ny, nz = nx * inv, ny * inv, nz * inv
     H, W = mask.shape
-    r = pixel_rays(K, H, W)
-    cos = jnp.abs(jnp.sum(n * r, axis=-1)) / jnp.linalg.norm(r, axis=-1)
-    g, valid = normals_to_log_depth_gradients(n, K, min_cos=config.min_cos)
-    usable = mask & finite & (norm > 1e-6) & valid
+    fx, fy, cx, cy, skew = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
+    ry = (jnp.arange(H, dtype=nx.dtype)[:, None] - cy) / fy
+    rx = (jnp.arange(W, dtype=nx.dtype)[None, :] - cx - skew * ry) / fx
+    rn = jnp.sqrt(rx * rx + ry * ry + 1.0)
+    nr = nx * rx + ny * ry + nz
+    cos = jnp.abs(nr) / rn
+    valid = jnp.abs(nr) >= config.min_cos * rn
+    nr_safe = jnp.where(valid, nr, -config.min_cos * rn)
+    usable = mask & finite & (sq > 1e-12) & valid  # |n| > 1e-6
+    gu = jnp.where(usable, -nx / (fx * nr_safe), 0.0)
+    gv = jnp.where(usable, -ny / (fy * nr_safe), 0.0)
     ramp = _smoothstep((cos - config.min_cos) / (config.grazing_cos - config.min_cos))
-    g = jnp.where(usable[..., None], g, 0.0)
-    return g, usable, jnp.where(usable, ramp, 0.0)
+    return (gu, gv), usable, jnp.where(usable, ramp, 0.0)
 
 
 def effective_confidence(normals, confidence, mask, K, config: RefineConfig = RefineConfig()):
@@ -185,8 +204,9 @@ def _log_depth_problem(zeta_pd, g, lam_pair_src, rho, mask, how) -> GridLeastSqu
     m_v = mask[1:, :] & mask[:-1, :]
     w_h = jnp.where(m_h, _pair(lam_pair_src[:, 1:], lam_pair_src[:, :-1], how), 0.0)
     w_v = jnp.where(m_v, _pair(lam_pair_src[1:, :], lam_pair_src[:-1, :], how), 0.0)
-    gbar_h = 0.5 * (g[:, 1:, 0] + g[:, :-1, 0])
-    gbar_v = 0.5 * (g[1:, :, 1] + g[:-1, :, 1])
+    gu, gv = g
+    gbar_h = 0.5 * (gu[:, 1:] + gu[:, :-1])
+    gbar_v = 0.5 * (gv[1:, :] + gv[:-1, :])
     t_h = w_h * (gbar_h - (zeta_pd[:, 1:] - zeta_pd[:, :-1]))
     t_v = w_v * (gbar_v - (zeta_pd[1:, :] - zeta_pd[:-1, :]))
     rho = jnp.where(mask, rho, 1.0)
@@ -227,12 +247,18 @@ def _on_mask_box(fn, arrays, **static):
     box = _mask_box(mask, (H, W))
     if box is None:
         return fn(*arrays, **static)
+    return _solve_on_box(*arrays, fn=fn, box=box, static=tuple(sorted(static.items())))
+
+
+@functools.partial(jax.jit, static_argnames=("fn", "box", "static"))
+def _solve_on_box(depth_prior, normals, confidence, mask, K, *, fn, box, static):
+    """Crop, solve and pad back in one compiled call (no per-array dispatches on the host)."""
+    H, W = mask.shape
     v0, u0, h, w = box
     crop = lambda a: None if a is None else jnp.asarray(a)[v0:v0 + h, u0:u0 + w]  # noqa: E731
-    Kc = np.array(K, dtype=np.float64, copy=True)
-    Kc[0, 2] -= u0 * Kc[2, 2]
-    Kc[1, 2] -= v0 * Kc[2, 2]
-    out = fn(crop(depth_prior), crop(normals), crop(confidence), crop(mask), Kc.astype(np.asarray(K).dtype), **static)
+    K = jnp.asarray(K)
+    Kc = K.at[0, 2].add(-u0 * K[2, 2]).at[1, 2].add(-v0 * K[2, 2])
+    out = fn(crop(depth_prior), crop(normals), crop(confidence), crop(mask), Kc, **dict(static))
     pad = lambda a: jnp.pad(a, ((v0, H - v0 - h), (u0, W - u0 - w)))  # noqa: E731
     return out._replace(depth=pad(out.depth), log_depth=pad(out.log_depth), confidence=pad(out.confidence))
 

@@ -63,7 +63,7 @@ import jax.numpy as jnp
 import lineax as lx
 import optimistix as optx
 
-from ._multigrid import Hierarchy, build_hierarchy, stencil_from_problem, v_cycle
+from ._multigrid import Hierarchy, build_hierarchy, pad, padded_matvec, stencil_from_problem, unpad, v_cycle, v_cycle_padded
 from ._problem import GridLeastSquares, energy, normal_diagonal, normal_matvec, normal_rhs
 
 __all__ = ["SolverConfig", "SolveInfo", "solve_grid_least_squares"]
@@ -238,43 +238,52 @@ class _MultigridPCG(lx.AbstractLinearSolver):
         return operator
 
     def compute(self, state, vector, options):
-        del options
-        op = state
+        # ``state`` (the operator lineax differentiates) is the Jacobi-scaled normal operator
+        # ``A~ = S A S`` of the problem the multigrid was built from; we iterate with the same
+        # operator in its stored form (the padded stencil of ``A``, numerically identical, and one
+        # pass instead of the pair-residual form of ``normal_matvec``). PCG on ``(A~, S^-1 V S^-1)``
+        # for ``y`` is PCG on ``(A, V)`` for ``u = S y`` (same iterates in exact arithmetic), with
+        # the scaled residual ``r_y = S r_u``, so the stopping test weighs ``r_u^2`` by ``1/diag(A)``.
+        del options, state
         mg = jax.lax.stop_gradient(self.multigrid)
+        h = mg.hierarchy
+        A = h.padded[0]
         scale = _rms(vector)
         scale = jnp.where(scale > 0, scale, 1.0)
-        b = vector / scale
-        tol2 = jnp.asarray(self.tol, b.dtype) ** 2
+        f = pad(mg.sqrt_d * (vector / scale))
+        n = vector.size
+        tol2 = jnp.asarray(self.tol, f.dtype) ** 2 * n
+        w = A.inv_d
 
         def cond(carry):
             _, _, _, _, rr, ok, k = carry
             return ok & (rr > tol2) & (k < self.max_steps)
 
         def body(carry):
-            x, r, p, gamma, _, _, k = carry
-            q = op.mv(p)
+            u, r, p, gamma, _, _, k = carry
+            q = padded_matvec(A, p)
             pq = jnp.sum(p * q)
             alpha = jnp.where(pq > 0, gamma / jnp.where(pq > 0, pq, 1.0), 0.0)
-            x = x + alpha * p
+            u = u + alpha * p
             r = r - alpha * q
-            z = mg.apply(r)
+            z = v_cycle_padded(h, r)
             gamma_new = jnp.sum(z * r)
             p = z + (gamma_new / gamma) * p
             ok = (pq > 0) & (gamma_new > 0)
-            return x, r, p, jnp.where(ok, gamma_new, gamma), jnp.mean(r * r), ok, k + 1
+            return u, r, p, jnp.where(ok, gamma_new, gamma), jnp.sum(w * r * r), ok, k + 1
 
-        z = mg.apply(b)
-        gamma = jnp.sum(z * b)
-        init = (jnp.zeros_like(b), b, z, jnp.where(gamma > 0, gamma, 1.0), jnp.mean(b * b), gamma > 0,
+        z = v_cycle_padded(h, f)
+        gamma = jnp.sum(z * f)
+        init = (jnp.zeros_like(f), f, z, jnp.where(gamma > 0, gamma, 1.0), jnp.sum(w * f * f), gamma > 0,
                 jnp.asarray(0, jnp.int32))
-        x, _, _, _, rr, _, k = jax.lax.while_loop(cond, body, init)
+        u, _, _, _, rr, _, k = jax.lax.while_loop(cond, body, init)
         if self.report_failure:
             result = lx.RESULTS.where(rr <= tol2, lx.RESULTS.successful, lx.RESULTS.max_steps_reached)
         else:
             # An adjoint solve that used all its steps is still the best estimate available; never
             # make a backward pass throw (the forward result carries the flag).
             result = lx.RESULTS.successful
-        return x * scale, result, {"num_steps": k}
+        return mg.sqrt_d * unpad(u) * scale, result, {"num_steps": k}
 
     def transpose(self, state, options):
         return state, options

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from jmvps import refine as R
-from jmvps.geometry import pixel_rays
+from jmvps.geometry import normals_to_log_depth_gradients, pixel_rays, safe_normalize
 
 # Tolerances per dtype (one table, see STYLE.md).
 TOL = {np.float32: dict(agree=1e-4), np.float64: dict(solve=1e-11, grad=1e-5)}
@@ -100,10 +100,40 @@ def test_matches_dense_reference():
     c = cfg(min_cos=1e-3, grazing_cos=2e-3)
     res = R.refine_depth(prior.astype(np.float32), n.astype(np.float32), lam.astype(np.float32), m, K, c)
     lam_eff = np.asarray(res.confidence, np.float64)
-    g = np.asarray(R._refine.normals_to_log_depth_gradients(jnp.asarray(n, jnp.float32), jnp.asarray(K, jnp.float32), 1e-3)[0], np.float64)
+    g = np.asarray(normals_to_log_depth_gradients(jnp.asarray(n, jnp.float32), jnp.asarray(K, jnp.float32), 1e-3)[0], np.float64)
     zeta_ref = dense_eq3(np.log(np.where(m, prior, 1.0)), g, lam_eff, m, c.confidence_floor)
     np.testing.assert_allclose(np.asarray(res.log_depth)[m], zeta_ref[m], atol=2e-5)
     assert np.all(np.asarray(res.depth)[~m] == 0)
+
+
+def test_channel_gradients_match_geometry():
+    """The refinement's per-channel normal -> log-depth-gradient code equals jmvps.geometry's
+    (renormalisation, grazing test, clamped n.r), with non-unit, zero, NaN and grazing normals."""
+    rng = np.random.default_rng(3)
+    Hh, Ww = 9, 11
+    n = rng.standard_normal((Hh, Ww, 3)) * rng.uniform(0.5, 2.0, (Hh, Ww, 1))
+    n[..., 2] = -np.abs(n[..., 2])
+    n[0, 0] = 0.0
+    n[1, 2, 1] = np.nan
+    r = np.asarray(pixel_rays(jnp.asarray(K), Hh, Ww))
+    t = np.cross(r[3, 4], [0.0, 1.0, 0.0])
+    n[3, 4] = t / np.linalg.norm(t) + 1e-3 * r[3, 4]  # grazing
+    mask = np.ones((Hh, Ww), bool)
+    mask[2, 2] = False
+    c = cfg()
+    (gu, gv), usable, weight = R._refine._normal_gradients(jnp.asarray(n, jnp.float32), jnp.asarray(mask),
+                                                           jnp.asarray(K, jnp.float32), c)
+    finite = np.all(np.isfinite(n), -1)
+    nu = np.asarray(safe_normalize(jnp.asarray(np.where(finite[..., None], n, 0.0), jnp.float32)))
+    g, valid = normals_to_log_depth_gradients(jnp.asarray(nu), jnp.asarray(K, jnp.float32), c.min_cos)
+    want = mask & finite & (np.linalg.norm(np.where(finite[..., None], n, 0.0), axis=-1) > 1e-6) & np.asarray(valid)
+    assert not want[3, 4] and not want[0, 0] and not want[1, 2] and not want[2, 2] and want.sum() > 90
+    np.testing.assert_array_equal(np.asarray(usable), want)
+    np.testing.assert_allclose(np.asarray(gu), np.where(want, np.asarray(g)[..., 0], 0.0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(gv), np.where(want, np.asarray(g)[..., 1], 0.0), rtol=1e-5, atol=1e-6)
+    cos = np.abs(np.sum(nu * r, -1)) / np.linalg.norm(r, axis=-1)
+    t = np.clip((cos - c.min_cos) / (c.grazing_cos - c.min_cos), 0, 1)
+    np.testing.assert_allclose(np.asarray(weight), np.where(want, t * t * (3 - 2 * t), 0.0), rtol=1e-5, atol=1e-6)
 
 
 def test_plane_exact_normals_biased_prior_recovers_surface():
