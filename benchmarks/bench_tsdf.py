@@ -6,7 +6,10 @@ same voxel size, truncation (4 voxels) and block size (8^3). The two run in alte
 (all frames of one, then all frames of the other, several rounds), not frame by frame: their
 thread pools otherwise stall each other. Block activation: ours with every pixel (stride 1,
 every block crossed by a pixel's truncation segment) and with stride 4 (Open3D's own rule:
-every 4th pixel in rows and columns, 4 samples on its segment). Mesh extraction and a 250x250
+every 4th pixel in rows and columns, 4 samples on its segment); ``ours_slope``: stride 1 with the
+depth slope and a 2-voxel behind band (the settings of ``evaluate/eval_tsdf.py``). Mesh
+extraction (wall and process CPU time; the default vectorised marching cubes and, beside it,
+``method="skimage"``) and a 250x250
 ray cast (Open3D: ``VoxelBlockGrid.ray_cast`` over all blocks; ours: ``jmvps.tsdf.render``) are timed warm. Peak memory of ours is measured
 in a fresh subprocess (``VmHWM``, the peak resident set, after 36 frames and a mesh extraction,
 beside the process after importing jax and jmvps).
@@ -33,6 +36,9 @@ import numpy as np
 from jmvps import sim, tsdf
 
 
+SLOPE = {"depth_slope": True, "behind_voxels": 2.0}  # the settings of evaluate/eval_tsdf.py
+
+
 def capture_depths(path):
     config = sim.SimConfig(led_ids=sim.select_leds(1), shadows=False)
     mesh = sim.load_mesh(path, radius=0.04)
@@ -43,8 +49,8 @@ def capture_depths(path):
     return np.asarray(capture.K), depths, masks, poses
 
 
-def ours_phase(bounds, K, depths, masks, poses, stride, resolution, truncation):
-    state = tsdf.init(bounds, resolution, truncation_voxels=truncation, touch_stride=stride)
+def ours_phase(bounds, K, depths, masks, poses, stride, resolution, truncation, **fusion):
+    state = tsdf.init(bounds, resolution, truncation_voxels=truncation, touch_stride=stride, **fusion)
     times = []
     for depth, mask, T in zip(depths, masks, poses):
         t0 = time.perf_counter()
@@ -52,9 +58,11 @@ def ours_phase(bounds, K, depths, masks, poses, stride, resolution, truncation):
         jax.block_until_ready(state.voxels)
         times.append(time.perf_counter() - t0)
     tsdf.extract_mesh(state)  # the first call compiles the pool slice for this block count
-    t0 = time.perf_counter()
-    mesh = tsdf.extract_mesh(state)
-    t_extract = time.perf_counter() - t0
+    t_extract = {}
+    for method in ("skimage", "blocks"):  # blocks last: its mesh is the one counted
+        t0, c0 = time.perf_counter(), time.process_time()
+        mesh = tsdf.extract_mesh(state, method=method)
+        t_extract[method] = (time.perf_counter() - t0, time.process_time() - c0)
     jax.block_until_ready(tsdf.render(state, K, poses[-1], depths.shape[1:]))
     t0 = time.perf_counter()
     jax.block_until_ready(tsdf.render(state, K, poses[-1], depths.shape[1:]))
@@ -126,15 +134,22 @@ def main():
     del probe
     ours_phase(bounds, K, depths[:2], masks[:2], poses[:2], 1, args.resolution, args.truncation)  # compile
     ours_phase(bounds, K, depths[:2], masks[:2], poses[:2], 4, args.resolution, args.truncation)
-    runs = {"ours_stride1": [], "ours_stride4": [], "open3d": []}
+    ours_phase(bounds, K, depths[:2], masks[:2], poses[:2], 1, args.resolution, args.truncation, **SLOPE)
+    variants = (("ours_stride1", 1, {}), ("ours_stride4", 4, {}), ("ours_slope", 1, SLOPE))
+    runs = {"ours_stride1": [], "ours_stride4": [], "ours_slope": [], "open3d": []}
+    extract_cpu = {k: [] for k in runs}
+    extract_skimage = {k: [] for k in runs}
     extract = {k: [] for k in runs}
     render = {k: [] for k in runs}
     blocks = {}
     for _ in range(args.rounds):
-        for key, stride in (("ours_stride1", 1), ("ours_stride4", 4)):
-            t, te, nb, nv, tr = ours_phase(bounds, K, depths, masks, poses, stride, args.resolution, args.truncation)
+        for key, stride, fusion in variants:
+            t, te, nb, nv, tr = ours_phase(bounds, K, depths, masks, poses, stride, args.resolution, args.truncation,
+                                           **fusion)
             runs[key] += t[1:]
-            extract[key].append(te)
+            extract[key].append(te["blocks"][0])
+            extract_cpu[key].append(te["blocks"][1])
+            extract_skimage[key].append(te["skimage"])
             render[key].append(tr)
             blocks[key] = (nb, nv)
         t, te, nb, nv, tr = open3d_phase(voxel_size, K, depths, masks, poses, args.truncation)
@@ -165,7 +180,12 @@ def main():
         t = 1e3 * np.asarray(t)
         result["per_frame_ms"][key] = {"median": float(np.median(t)), "min": float(t.min()), "p90": float(np.percentile(t, 90))}
         result["extract_s"][key] = {"median": float(np.median(extract[key])), "min": float(np.min(extract[key]))}
-    for key in ("ours_stride1", "ours_stride4"):
+        if extract_cpu[key]:
+            result["extract_s"][key] |= {
+                "cpu_median": float(np.median(extract_cpu[key])),
+                "skimage_median": float(np.median([w for w, _ in extract_skimage[key]])),
+                "skimage_cpu_median": float(np.median([c for _, c in extract_skimage[key]]))}
+    for key in ("ours_stride1", "ours_stride4", "ours_slope"):
         result["per_frame_ms"][key]["ratio_to_open3d_median"] = result["per_frame_ms"][key]["median"] / (1e3 * o3d_median)
         result["per_frame_ms"][key]["ratio_to_open3d_min"] = (result["per_frame_ms"][key]["min"]
                                                             / result["per_frame_ms"]["open3d"]["min"])
@@ -175,7 +195,8 @@ def main():
         r, e = result["per_frame_ms"][key], result["extract_s"][key]
         extra = f" ratio (median) {r['ratio_to_open3d_median']:.2f} (min) {r['ratio_to_open3d_min']:.2f}" if key != "open3d" else ""
         print(f"{key:13s} integrate median {r['median']:7.1f} ms min {r['min']:7.1f} ms |"
-              f" extract median {e['median']:.2f} s | render {result['render_s'][key]:.2f} s |"
+              f" extract median {e['median']:.2f} s" + (f" (cpu {e['cpu_median']:.2f} s; skimage {e['skimage_median']:.2f} s,"
+              f" cpu {e['skimage_cpu_median']:.2f} s)" if "cpu_median" in e else "") + f" | render {result['render_s'][key]:.2f} s |"
               f" blocks {blocks[key][0]} vertices {blocks[key][1]}{extra}")
     for key, m in memory.items():
         print(f"{key:13s} peak RSS {m['peak_rss_mb']:.0f} MB (after import {m['after_import_mb']:.0f} MB, "

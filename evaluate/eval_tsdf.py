@@ -2,11 +2,18 @@
 
 For each shared mesh (scaled to a 4 cm radius), simulates the paper's 36-view capture
 (``jmvps.sim.simulate_capture``, 250x250, f = 240 px, 10 cm stand-off), fuses the ground-truth
-depth maps into a 512^3 volume over the bounds estimated from the first view
-(``jmvps.tsdf.bounds_from_depth``) and into Open3D's ``VoxelBlockGrid`` at the same voxel size
-and truncation, and compares both meshes with the visible ground-truth surface
+depth maps into a 512^3 volume and into Open3D's ``VoxelBlockGrid`` at the same voxel size and
+truncation, and compares both meshes with the visible ground-truth surface
 (``jmvps.metrics.mesh_metrics``: F-score at 0.5 mm, Chamfer-L1). Also prints the sampling
 floor (ground truth against an independent sampling of itself).
+
+Volume bounds (``--bounds``): ``all`` (default), the box of every view's back-projected depth
+grown by 10 % of its largest side on each side; ``first``, ``jmvps.tsdf.bounds_from_depth`` of
+the first view (what the pipeline does), which cuts off parts hidden in that view (the teapot's
+handle, an ear of suzanne) and so measures the bounds guess, not the fusion.
+Fusion settings: ``--depth-slope`` and ``--behind-voxels`` (``jmvps.tsdf.TsdfConfig``; by
+default on and 2 voxels, the settings for surfaces seen from both sides; ``--plain`` gives the
+library defaults, plain Curless & Levoy with nearest-pixel projective distances like Open3D).
 
 Usage:
     python evaluate/eval_tsdf.py [--meshes DIR] [--resolution 512] [--samples 2000000]
@@ -54,6 +61,22 @@ def open3d_fuse(depths, masks, K, poses, voxel_size, truncation_voxels, block_re
     return out, times, t_mesh
 
 
+def all_view_bounds(depths, masks, K, poses, margin=0.1):
+    """``(2, 3)`` world box of every view's back-projected valid depth, grown by ``margin`` of its
+    largest side on each side."""
+    from jmvps.geometry import backproject
+
+    points = []
+    for depth, mask, T in zip(depths, masks, poses):
+        valid = mask & np.isfinite(depth) & (depth > 0)
+        X = np.asarray(backproject(np.where(valid, depth, 0.0), K), np.float64)[valid]
+        points.append(X @ T[:3, :3].T + T[:3, 3])
+    points = np.concatenate(points)
+    lo, hi = points.min(0), points.max(0)
+    pad = margin * float(np.max(hi - lo))
+    return np.stack([lo - pad, hi + pad])
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--meshes", default="/work/shared/data/meshes")
@@ -62,31 +85,44 @@ def main():
     parser.add_argument("--touch-stride", type=int, default=1)
     parser.add_argument("--samples", type=int, default=2_000_000, help="points sampled per mesh")
     parser.add_argument("--no-open3d", action="store_true")
+    parser.add_argument("--bounds", choices=("all", "first"), default="all")
+    parser.add_argument("--behind-voxels", type=float, default=2.0)
+    parser.add_argument("--no-depth-slope", dest="depth_slope", action="store_false")
+    parser.add_argument("--plain", action="store_true", help="library defaults: no depth slope, full behind band")
+    parser.add_argument("--only", default=None, help="comma-separated mesh names to evaluate")
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "eval_tsdf.json"))
     args = parser.parse_args()
 
     config = sim.SimConfig(led_ids=sim.select_leds(1), shadows=False)
     results = {"settings": vars(args) | {"sim": config.to_dict()}, "meshes": {}}
+    fusion = {} if args.plain else {"depth_slope": args.depth_slope, "behind_voxels": args.behind_voxels}
+    results["settings"]["fusion"] = fusion
     for path in sorted(glob.glob(os.path.join(args.meshes, "*.obj"))):
         name = os.path.splitext(os.path.basename(path))[0]
+        if args.only and name not in args.only.split(","):
+            continue
         mesh = sim.load_mesh(path, radius=0.04)
         capture, gt = sim.simulate_capture(mesh, config, seed=0)
         K = np.asarray(capture.K)
         depths = np.stack([v.depth for v in gt.views])
         masks = np.stack([v.mask for v in gt.views])
         poses = np.stack([v.T_world_cam for v in gt.views])
-        bounds = tsdf.bounds_from_depth(depths[0], masks[0], K, poses[0])
+        if args.bounds == "first":
+            bounds = tsdf.bounds_from_depth(depths[0], masks[0], K, poses[0])
+        else:
+            bounds = all_view_bounds(depths, masks, K, poses)
 
-        state = tsdf.init(bounds, args.resolution, truncation_voxels=args.truncation, touch_stride=args.touch_stride)
+        state = tsdf.init(bounds, args.resolution, truncation_voxels=args.truncation, touch_stride=args.touch_stride,
+                          **fusion)
         times = []
         for depth, mask, T in zip(depths, masks, poses):
             t0 = time.perf_counter()
             state = tsdf.integrate(state, depth, mask, K, T)
             jax.block_until_ready(state.voxels)
             times.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        ours = tsdf.extract_mesh(state)
-        t_mesh = time.perf_counter() - t0
+        t0, c0 = time.perf_counter(), time.process_time()
+        ours = tsdf.extract_mesh(state, method="blocks")
+        t_mesh, c_mesh = time.perf_counter() - t0, time.process_time() - c0
         visibility = dict(depths=depths, masks=masks, K=K, T_world_cams=poses, tolerance=0.5e-3)
         row = {
             "bounds": bounds.tolist(),
@@ -94,7 +130,7 @@ def main():
             "blocks": int(state.num_blocks),
             "status": int(state.status),
             "ours": metrics.mesh_metrics(ours, mesh, num_samples=args.samples, visibility=visibility).as_dict()
-            | {"integrate_ms_median": 1e3 * float(np.median(times[1:])), "extract_s": t_mesh,
+            | {"integrate_ms_median": 1e3 * float(np.median(times[1:])), "extract_s": t_mesh, "extract_cpu_s": c_mesh,
                "vertices": len(ours.vertices)},
             "sampling_floor": metrics.mesh_metrics(mesh, mesh, num_samples=args.samples, visibility=visibility,
                                                    seed=7).as_dict(),
@@ -111,6 +147,7 @@ def main():
             line += (f" | open3d F {row['open3d']['fscore']:.4f} CD {row['open3d']['chamfer_l1_mm']:.4f} mm"
                      f" (P {row['open3d']['precision']:.4f} R {row['open3d']['recall']:.4f})")
         line += f" | floor F {row['sampling_floor']['fscore']:.4f} CD {row['sampling_floor']['chamfer_l1_mm']:.4f} mm"
+        line += f" | extract {t_mesh:.2f} s (cpu {c_mesh:.2f} s)"
         print(line, flush=True)
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out, "w") as f:

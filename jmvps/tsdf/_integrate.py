@@ -8,7 +8,11 @@ blocks are projected into the image (nearest pixel) and updated with the running
     V <- (W V + w v) / (W + w),    W <- min(W + w, W_max),    v = min(sdf / mu, 1),
 
 where ``sdf = D(pi(x)) - z(x)`` is the projective signed distance along the camera's z axis
-(nearest pixel), applied where the pixel is valid and ``sdf > -mu`` (DESIGN.md). Voxels of the
+(nearest pixel), applied where the pixel is valid and ``sdf > -mu`` (DESIGN.md). Options
+(``TsdfConfig``): ``depth_slope`` takes ``D`` at the voxel's sub-pixel position from the depth
+map's local slope and scales ``sdf`` to the distance normal to the local surface plane;
+``behind_voxels`` gives samples deeper than that behind the surface ``behind_weight`` times the
+weight (a surface seen from both sides then stays within that depth of the truth). Voxels of the
 frame's blocks in free space (``sdf >= mu``) are carved to ``+1``; blocks not touched by this
 frame are left alone, and a band voxel whose block no centre-ray segment crosses (a block
 corner between two rays) waits for another frame: Open3D's ``VoxelBlockGrid`` behaves the same
@@ -198,23 +202,81 @@ def _project(X, K, H, W):
     return jnp.where(inb, v * W + u, -1.0).astype(jnp.int32)
 
 
-def _update_rows(cfg, rows, feats, z, mu, has_weight, frame_weight):
+def _depth_slope(d, valid, K, min_cos):
+    """Local slope of a depth map: ``(H, W, 3)`` per pixel ``dD/du``, ``dD/dv`` and the distance
+    scale ``c = |n . r|`` (``n`` the unit normal of the back-projected surface, ``r = K^-1 [u, v, 1]``),
+    which turns a projective distance ``D - z`` near the pixel into the distance normal to the
+    local plane; ``c = 0`` marks pixels seen more grazing than ``min_cos``.
+
+    Differences are taken between valid pixels only and never across a depth jump (a change of
+    more than 8 pixel footprints per pixel, i.e. beyond ~83 degrees of slant): the central
+    difference where both sides agree to within half of the larger, else the smaller one-sided
+    difference (the one that does not reach across an edge), else 0 (a fronto-parallel plane).
+    """
+    fx, fy, s = K[0, 0], K[1, 1], K[0, 1]
+    H, W = d.shape
+    jump = 8.0 * d / jnp.minimum(fx, fy)
+    dp = jnp.pad(d, 1)
+    vp = jnp.pad(valid, 1)
+
+    def slope(fwd, bwd):
+        f, b = dp[fwd] - d, d - dp[bwd]
+        fv = vp[fwd] & valid & (jnp.abs(f) < jump)
+        bv = vp[bwd] & valid & (jnp.abs(b) < jump)
+        central = fv & bv & (jnp.abs(f - b) <= 0.5 * jnp.maximum(jnp.abs(f), jnp.abs(b)))
+        one = jnp.where(fv & (~bv | (jnp.abs(f) <= jnp.abs(b))), f, jnp.where(bv, b, 0.0))
+        return jnp.where(central, 0.5 * (f + b), one)
+
+    inner = slice(1, H + 1), slice(1, W + 1)
+    gu = slope((inner[0], slice(2, W + 2)), (inner[0], slice(0, W)))
+    gv = slope((slice(2, H + 2), inner[1]), (slice(0, H), inner[1]))
+    r = pixel_rays(K, H, W)
+    # Tangents of P = D r: a = dP/du = gu r + D dr/du, b = dP/dv = gv r + D dr/dv, and
+    # (a x b) . r = D^2 / (fx fy) exactly, so c = |n . r| = D^2 / (fx fy |a x b|).
+    a = gu[..., None] * r + (d / fx)[..., None] * jnp.array([1.0, 0.0, 0.0])
+    b = gv[..., None] * r + (d / fy)[..., None] * jnp.stack([-s / fx, jnp.ones_like(s), jnp.zeros_like(s)])
+    n = jnp.linalg.norm(jnp.cross(a, b), axis=-1)
+    c = jnp.where(valid, d * d / (fx * fy * jnp.where(valid, n, 1.0)), 1.0)
+    cos = c / jnp.linalg.norm(r, axis=-1)
+    c = jnp.where(cos >= min_cos, c, 0.0)
+    return jnp.stack([gu, gv, c], -1)
+
+
+def _update_rows(cfg, rows, feats, X, K, mu, has_weight, frame_weight):
     """Curless & Levoy update of a chunk of blocks.
 
     Args:
         rows: ``(CH, F, V)`` voxel channels before the update.
         feats: ``(CH, V, P)`` image features at each voxel's pixel: depth (0 = none), then the
-            per-pixel weight when ``has_weight``, then the attributes.
-        z: ``(CH, V)`` voxel depth in the camera frame.
+            per-pixel weight when ``has_weight``, then the depth slope (``dD/du, dD/dv, c``) when
+            ``cfg.depth_slope``, then the attributes.
+        X: ``(CH, V, 3)`` voxel centres in the camera frame.
+        K: ``(3, 3)`` intrinsics.
         frame_weight: the scalar weight of the frame when there is no per-pixel weight.
 
     Returns:
         ``(CH, F, V)`` updated channels.
     """
     d = feats[..., 0] if feats.ndim == 3 else feats
-    sdf = d - z
-    upd = (d > 0) & (sdf > -mu)
+    z = X[..., 2]
+    if cfg.depth_slope:
+        # The depth at the voxel's sub-pixel position (first order from its nearest pixel), and
+        # the projective distance scaled to the distance normal to the local plane.
+        inv_z = 1.0 / jnp.where(z > 1e-6, z, 1.0)
+        y = X[..., 1] * inv_z
+        uf = K[0, 0] * X[..., 0] * inv_z + K[0, 1] * y + K[0, 2]
+        vf = K[1, 1] * y + K[1, 2]
+        k = 1 + has_weight
+        gu, gv, scale = feats[..., k], feats[..., k + 1], feats[..., k + 2]
+        du, dv = uf - jnp.floor(uf + 0.5), vf - jnp.floor(vf + 0.5)
+        sdf = (d + gu * du + gv * dv - z) * scale
+        upd = (d > 0) & (scale > 0) & (sdf > -mu)
+    else:
+        sdf = d - z
+        upd = (d > 0) & (sdf > -mu)
     w = jnp.where(upd, feats[..., 1] if has_weight else frame_weight, 0.0)
+    if cfg.full_weight_voxels < cfg.truncation_voxels:
+        w = jnp.where(sdf > -mu * (cfg.full_weight_voxels / cfg.truncation_voxels), w, cfg.behind_weight * w)
     val = jnp.minimum(sdf / mu, 1.0)
     T_old, W_old = rows[:, 0], rows[:, 1]
     W_sum = W_old + w
@@ -226,7 +288,7 @@ def _update_rows(cfg, rows, feats, z, mu, has_weight, frame_weight):
         A_sum = A_old + wa
         frac = jnp.where(wa > 0, wa / jnp.where(wa > 0, A_sum, 1.0), 0.0)
         out.append(jnp.minimum(A_sum, cfg.max_weight))
-        first = 1 + has_weight
+        first = 1 + has_weight + 3 * cfg.depth_slope
         for a in range(cfg.num_attributes):
             old = rows[:, 3 + a]
             out.append(old + frac * (feats[..., first + a] - old))
@@ -255,6 +317,8 @@ def _integrate_impl(state: TsdfVolume, depth, mask, K, T_world_cam, weight, norm
     feats = [d[..., None]]
     if has_weight:
         feats.append(w_img[..., None])
+    if cfg.depth_slope:
+        feats.append(_depth_slope(d, valid, K, cfg.min_cos))
     if normals is not None:
         feats.append(_rotate(normals, T_safe[:3, :3].T))
     if colours is not None:
@@ -285,7 +349,7 @@ def _integrate_impl(state: TsdfVolume, depth, mask, K, T_world_cam, weight, norm
     def body(c, carry):
         pool, surface, pix_next, feats_c, rows_c = carry
         feats_next = feats[pix_next]
-        rows_new = _update_rows(cfg, rows_c, feats_c, X_of(c)[..., 2], mu, has_weight, frame_weight)
+        rows_new = _update_rows(cfg, rows_c, feats_c, X_of(c), K, mu, has_weight, frame_weight)
         pool = pool.at[slots_of(c)].set(rows_new, mode="drop")
         in_band = jnp.any((rows_new[:, 1] > 0) & (rows_new[:, 0] < 1.0), axis=-1)
         surface = surface.at[slots_of(c)].set(in_band, mode="drop")

@@ -1,13 +1,16 @@
 """Mesh extraction (marching cubes over the allocated blocks) and PLY export (host side).
 
 Only blocks whose cube (the block's voxels plus one layer from its +x/+y/+z neighbours) holds
-a sign change between observed voxels are meshed. Their cubes are laid side by side in one
-array, separated by masked cells, and handed to one call of scikit-image's Lewiner marching
-cubes (Lorensen & Cline 1987; Lewiner et al. 2003) with a cell mask that keeps only cells whose
-8 corners are all observed (weight > threshold): unobserved space never produces the spurious
-surface it would between the last observed ``-1`` voxels and the empty ``+1`` ones. Vertices
-shared by neighbouring blocks come out identical and are merged. The cubes of consecutive tiles
-never share a cell, so every cell of the volume is meshed at most once.
+a sign change between observed voxels are meshed, and only cells whose 8 corners are all
+observed (weight > threshold): unobserved space never produces the spurious surface it would
+between the last observed ``-1`` voxels and the empty ``+1`` ones. Every cell of the volume
+belongs to exactly one block's cube, so it is meshed once.
+
+Two marching cubes (Lorensen & Cline 1987) back ends give the same vertices: the default
+``"blocks"`` (``_mc.marching_cubes_blocks``: vectorised numpy over all cubes at once, one vertex
+per crossed grid edge, no merging), and ``"skimage"``: the cubes laid side by side on a lattice,
+separated by masked cells, in one call of scikit-image's Lewiner marching cubes (Lewiner et al.
+2003), whose vertices shared by neighbouring blocks are then merged on their grid edges.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ import numpy as np
 import trimesh
 from skimage.measure import marching_cubes
 
+from ._mc import marching_cubes_blocks
 from ._volume import TsdfVolume
 
 __all__ = ["extract_mesh", "export_ply"]
@@ -78,32 +82,21 @@ def _padded_call(fn, state, points):
     return np.asarray(fn(state, jnp.asarray(padded)))[:n]
 
 
-def extract_mesh(state: TsdfVolume, *, weight_threshold: float = 0.0) -> trimesh.Trimesh:
-    """Extracts the zero level set as a triangle mesh.
+def _vertex_normals(vertices, faces):
+    """Area-weighted unit vertex normals of an oriented mesh (zero-area neighbourhoods: +z)."""
+    p0, p1, p2 = (vertices[faces[:, k]] for k in range(3))
+    a, b = (p1 - p0).T, (p2 - p0).T
+    fn = (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+    idx = faces.reshape(-1)
+    nrm = np.stack([np.bincount(idx, np.repeat(f, 3), minlength=len(vertices)) for f in fn], -1)
+    length = np.linalg.norm(nrm, axis=1, keepdims=True)
+    return np.where(length > 0, nrm / np.where(length > 0, length, 1.0), np.array([0.0, 0.0, 1.0]))
 
-    Args:
-        state: the volume.
-        weight_threshold: a cell is meshed only if its 8 voxels have weight above this.
 
-    Returns:
-        A ``trimesh.Trimesh`` with vertices in world metres, faces oriented outwards (towards
-        positive TSDF, i.e. towards the cameras), unit vertex normals (the fused normals when the
-        volume fuses them, else the TSDF gradient from marching cubes), and vertex colours (uint8 RGBA from the fused
-        colour in [0, 1], grey levels for one channel) when colour is fused. An empty mesh when
-        there is no surface.
-    """
-    cfg = state.config
-    B = cfg.block_size
-    empty = trimesh.Trimesh(vertices=np.zeros((0, 3)), faces=np.zeros((0, 3), np.int64), process=False)
-    if int(state.num_blocks) == 0:
-        return empty
-    tsdf, weight, coords = _assemble_cubes(state)
-    observed = weight > weight_threshold
-    keep = np.any(observed & (tsdf < 0), axis=(1, 2, 3)) & np.any(observed & (tsdf > 0), axis=(1, 2, 3))
-    tsdf, observed, coords = tsdf[keep], observed[keep], coords[keep]
+def _skimage_cubes(tsdf, observed, coords, B, R):
+    """The tiles on a lattice, one call of scikit-image's Lewiner marching cubes with the cell
+    mask, vertices merged on their grid edges; ``(grid vertices, faces, normals)``."""
     n = len(coords)
-    if n == 0:
-        return empty
     # A cell (lower corner c) is meshed iff its 8 corners are observed; skimage reads the mask
     # at the cell's upper corner c + 1, which is always inside the tile, so cells that would
     # straddle two tiles are never meshed.
@@ -127,10 +120,7 @@ def extract_mesh(state: TsdfVolume, *, weight_threshold: float = 0.0) -> trimesh
     cells[:n] = mask
     volume = volume.reshape(m, m, m, T, T, T).transpose(0, 3, 1, 4, 2, 5).reshape(m * T, m * T, m * T)
     cells = cells.reshape(m, m, m, T, T, T).transpose(0, 3, 1, 4, 2, 5).reshape(m * T, m * T, m * T)
-    try:
-        verts, faces, normals, _ = marching_cubes(volume, 0.0, mask=cells)
-    except (ValueError, RuntimeError):
-        return empty
+    verts, faces, normals, _ = marching_cubes(volume, 0.0, mask=cells)
     lattice = np.floor(verts / T).astype(np.int64)
     tile = (lattice[:, 0] * m + lattice[:, 1]) * m + lattice[:, 2]
     local = verts - (lattice * T).astype(np.float32)  # exact: small integers subtracted
@@ -140,14 +130,71 @@ def extract_mesh(state: TsdfVolume, *, weight_threshold: float = 0.0) -> trimesh
     frac = local - lower
     axis = np.where(frac[:, 0] > 1e-5, 0, np.where(frac[:, 1] > 1e-5, 1, np.where(frac[:, 2] > 1e-5, 2, 3)))
     li = coords[tile] * B + lower.astype(np.int64)
-    R = cfg.resolution + 2
     key = ((li[:, 0] * R + li[:, 1]) * R + li[:, 2]) * 4 + axis
     _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
     grid = (coords[tile[first]] * B).astype(np.float64) + local[first]  # voxel coordinates
     normals = -normals[first].astype(np.float64)  # skimage's descent normals point inwards
     faces = inverse.reshape(-1)[faces]
     faces = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])]
+    return grid, faces, normals
+
+
+def extract_mesh(state: TsdfVolume, *, weight_threshold: float = 0.0, method: str = "skimage") -> trimesh.Trimesh:
+    """Extracts the zero level set as a triangle mesh.
+
+    Args:
+        state: the volume.
+        weight_threshold: a cell is meshed only if its 8 voxels have weight above this.
+        method: ``"skimage"`` (default): scikit-image's Lewiner marching cubes on the blocks
+            laid side by side, then merged; ``"blocks"``: this package's vectorised marching
+            cubes over the blocks (``jmvps.tsdf._mc``, a generated Lorensen & Cline table, one
+            vertex per grid edge; not shown faster than scikit-image yet: 0.62-0.84 s vs
+            0.51-0.73 s CPU on the beetle in one loaded run). Both mesh the same cells and put
+            the vertices at the same places; they differ only in how ambiguous cells are split.
+
+    Returns:
+        A ``trimesh.Trimesh`` with vertices in world metres, faces oriented outwards (towards
+        positive TSDF, i.e. towards the cameras), unit vertex normals (the fused normals when the
+        volume fuses them, else from the mesh: the area-weighted face normals for ``"blocks"``,
+        the TSDF gradient for ``"skimage"``), and vertex colours (uint8 RGBA from the fused
+        colour in [0, 1], grey levels for one channel) when colour is fused. An empty mesh when
+        there is no surface.
+    """
+    if method not in ("blocks", "skimage"):
+        raise ValueError(f"method must be 'blocks' or 'skimage', got {method!r}")
+    cfg = state.config
+    B, G = cfg.block_size, cfg.grid_blocks
+    empty = trimesh.Trimesh(vertices=np.zeros((0, 3)), faces=np.zeros((0, 3), np.int64), process=False)
+    if int(state.num_blocks) == 0:
+        return empty
+    tsdf, weight, coords = _assemble_cubes(state)
+    observed = weight > weight_threshold
+    neg = tsdf < 0
+    keep = np.any(observed & neg, axis=(1, 2, 3)) & np.any(observed & ~neg, axis=(1, 2, 3))
+    tsdf, observed, coords = tsdf[keep], observed[keep], coords[keep]
+    if len(coords) == 0:
+        return empty
+    if method == "skimage":
+        try:
+            grid, faces, normals = _skimage_cubes(tsdf, observed, coords, B, cfg.resolution + 2)
+        except (ValueError, RuntimeError):
+            return empty
+    else:
+        lookup = np.full(G**3, -1, np.int64)
+        lookup[(coords[:, 0] * G + coords[:, 1]) * G + coords[:, 2]] = np.arange(len(coords))
+
+        def tile_of(bc):
+            inside = np.all((bc >= 0) & (bc < G), axis=1)
+            bc = np.clip(bc, 0, G - 1)
+            return np.where(inside, lookup[(bc[:, 0] * G + bc[:, 1]) * G + bc[:, 2]], -1)
+
+        grid, faces = marching_cubes_blocks(tsdf, observed, coords, B, tile_of)
+        if len(faces) == 0:
+            return empty
+        normals = None
     vertices = np.asarray(state.origin, np.float64) + (grid + 0.5) * float(state.voxel_size)
+    if normals is None:
+        normals = _vertex_normals(vertices, faces)
     if cfg.fuse_normals or cfg.colour_channels:
         attrs = _padded_call(_sample_attributes, state, vertices).astype(np.float64)
     if cfg.fuse_normals:

@@ -66,6 +66,23 @@ class TsdfConfig:
         active_capacity: most blocks one frame may touch (static size of the per-frame list).
         chunk_blocks: blocks processed per step of the integration loop.
         touch_stride: every how many pixels (rows and columns) activate blocks; 1 = all pixels.
+        behind_voxels: depth (voxels, projective) of the band behind the observed surface where a
+            sample gets its full weight; deeper samples (down to ``-mu``) get ``behind_weight``
+            times it. None = ``truncation_voxels`` (plain Curless & Levoy: the whole band at full
+            weight). A narrow band (1-2 voxels) keeps a surface seen from both sides (a
+            zero-thickness sheet, the inside of an open mesh) within that depth of the truth:
+            the deep "behind" samples of one side no longer cancel the "in front" samples of the
+            other, yet they still mark the inside of a solid as observed.
+        behind_weight: relative weight of samples deeper than ``behind_voxels`` (in ``(0, 1]``).
+        depth_slope: use the depth map's local slope (finite differences of neighbouring valid
+            pixels, never across a depth jump): the depth is taken at the voxel's sub-pixel
+            position (first order from its nearest pixel) instead of the nearest pixel's, and the
+            projective distance ``D - z`` is scaled by ``|n . K^-1 [u, v, 1]|`` (``n`` the local
+            unit normal), which turns it into the distance normal to the local surface plane.
+            Without it (the default, Open3D's rule) a slanted surface fuses as a staircase of
+            pixel-sized steps and its truncation band is stretched by ``1 / cos`` of the angle.
+        min_cos: with ``depth_slope``, samples whose surface is seen more grazing than this
+            cosine (between the normal and the viewing ray) are ignored; 0 keeps all.
         fuse_normals: also fuse a per-voxel unit normal (world frame).
         colour_channels: channels of a fused per-voxel colour / albedo (0 = none).
     """
@@ -78,6 +95,10 @@ class TsdfConfig:
     active_capacity: Optional[int] = None
     chunk_blocks: int = 128
     touch_stride: int = 1
+    behind_voxels: Optional[float] = None
+    behind_weight: float = 0.01
+    depth_slope: bool = False
+    min_cos: float = 0.0
     fuse_normals: bool = False
     colour_channels: int = 0
 
@@ -93,6 +114,19 @@ class TsdfConfig:
         if self.colour_channels < 0 or self.chunk_blocks <= 0 or self.touch_stride <= 0:
             raise ValueError(f"bad colour_channels={self.colour_channels}, chunk_blocks={self.chunk_blocks} "
                              f"or touch_stride={self.touch_stride}")
+        if self.behind_voxels is not None and not self.behind_voxels > 0:
+            raise ValueError(f"behind_voxels must be > 0 or None, got {self.behind_voxels}")
+        if not 0 <= self.min_cos < 1:
+            raise ValueError(f"min_cos must be in [0, 1), got {self.min_cos}")
+        if not 0 < self.behind_weight <= 1:
+            raise ValueError(f"behind_weight must be in (0, 1], got {self.behind_weight}")
+
+    @property
+    def full_weight_voxels(self) -> float:
+        """Depth in voxels of the full-weight band behind the surface (``behind_voxels`` or the truncation)."""
+        if self.behind_voxels is None:
+            return float(self.truncation_voxels)
+        return float(min(self.behind_voxels, self.truncation_voxels))
 
     @property
     def grid_blocks(self) -> int:

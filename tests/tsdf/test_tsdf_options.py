@@ -1,0 +1,192 @@
+"""TSDF options: the depth slope (sub-pixel depth, distance normal to the surface), the narrow
+full-weight band behind the surface, and the vectorised marching cubes against scikit-image's."""
+
+import numpy as np
+import pytest
+
+from jmvps import tsdf
+from jmvps.geometry import look_at, pixel_rays
+from jmvps.tsdf._mc import _CORNERS, _EDGES, case_table
+
+BOUNDS = np.array([[-0.04] * 3, [0.04] * 3])
+K = np.array([[70.0, 0, 27.3], [0, 61.0, 21.8], [0, 0, 1]])
+H, W = 44, 56
+
+
+def _plane_depth(T, point, normal):
+    """Exact z-depth of the plane through ``point`` with unit ``normal`` (world), seen from T."""
+    rays = np.asarray(pixel_rays(K, H, W), np.float64) @ T[:3, :3].T
+    o = T[:3, 3]
+    t = ((point - o) @ normal) / (rays @ normal)
+    return np.where(t > 0, t, 0.0).astype(np.float32)
+
+
+def _dense(state):
+    cfg = state.config
+    R, B = cfg.resolution, cfg.block_size
+    V, Wt = np.ones((R,) * 3), np.zeros((R,) * 3)
+    n = int(state.num_blocks)
+    for (bx, by, bz), t, w in zip(np.asarray(state.block_coords)[:n], np.asarray(state.tsdf)[:n],
+                                  np.asarray(state.weight)[:n]):
+        V[bx * B:(bx + 1) * B, by * B:(by + 1) * B, bz * B:(bz + 1) * B] = t.reshape(B, B, B)
+        Wt[bx * B:(bx + 1) * B, by * B:(by + 1) * B, bz * B:(bz + 1) * B] = w.reshape(B, B, B)
+    return V, Wt
+
+
+def _centres(state):
+    R = state.config.resolution
+    g = np.stack(np.meshgrid(*(np.arange(R),) * 3, indexing="ij"), -1)
+    return np.asarray(state.origin, np.float64) + (g + 0.5) * float(state.voxel_size)
+
+
+def test_depth_slope_gives_the_distance_to_a_slanted_plane():
+    """A plane at ~50 degrees to the view: with the slope the fused TSDF is the signed distance
+    normal to the plane; without it the nearest pixel's projective distance, off by the slant."""
+    T = look_at([0.0, 0.0, 0.1], [0.0, 0.0, 0.0], up=(0.0, 1.0, 0.0))
+    normal = np.array([np.sin(0.87), 0.0, np.cos(0.87)])  # towards the camera, tilted about y
+    point = np.zeros(3)
+    depth = _plane_depth(T, point, normal)
+    mask = depth > 0
+    errors = {}
+    for slope in (False, True):
+        state = tsdf.init(BOUNDS, 64, depth_slope=slope)
+        state = tsdf.integrate(state, depth, mask, K, T)
+        V, Wt = _dense(state)
+        mu = state.config.truncation_voxels * float(state.voxel_size)
+        sdf = (_centres(state) - point) @ normal
+        inner = (np.abs(sdf) < 0.6 * mu) & (Wt > 0)
+        inner[:8], inner[-8:], inner[:, :8], inner[:, -8:] = False, False, False, False  # away from the image rim
+        assert inner.sum() > 2000
+        errors[slope] = np.abs(V[inner] * mu - sdf[inner]) / float(state.voxel_size)
+    # nearest pixel: the depth steps (~0.7 voxel per pixel at this slant) and the band is
+    # stretched by 1/cos; with the slope both are gone up to second-order terms (a plane's depth is not linear in pixels)
+    assert np.percentile(errors[False], 90) > 0.3
+    assert np.percentile(errors[True], 99) < 0.05  # second order in the sub-pixel offset
+
+
+def test_min_cos_drops_grazing_samples():
+    T = look_at([0.0, 0.0, 0.1], [0.0, 0.0, 0.0], up=(0.0, 1.0, 0.0))
+    normal = np.array([np.sin(1.3), 0.0, np.cos(1.3)])  # ~75 degrees to the view
+    depth = _plane_depth(T, np.zeros(3), normal)
+    kept = tsdf.integrate(tsdf.init(BOUNDS, 64, depth_slope=True, min_cos=0.1), depth, depth > 0, K, T)
+    # the rays span +-21 degrees across the image: cos(ray, normal) <= cos(75 - 21 degrees) < 0.6
+    dropped = tsdf.integrate(tsdf.init(BOUNDS, 64, depth_slope=True, min_cos=0.65), depth, depth > 0, K, T)
+    assert float(np.max(np.asarray(kept.weight))) == 1.0
+    assert float(np.max(np.asarray(dropped.weight))) == 0.0
+
+
+def test_behind_band_weights():
+    """Samples deeper than behind_voxels behind the surface get behind_weight times the weight."""
+    T = look_at([0.0, 0.0, 0.1], [0.0, 0.0, 0.0], up=(0.0, 1.0, 0.0))
+    depth = np.full((H, W), 0.1, np.float32)
+    state = tsdf.init(BOUNDS, 64, behind_voxels=1.5, behind_weight=0.05)
+    state = tsdf.integrate(state, depth, np.ones((H, W), bool), K, T, weight=2.0)
+    V, Wt = _dense(state)
+    vs = float(state.voxel_size)
+    mu = state.config.truncation_voxels * vs
+    sdf = _centres(state)[30, 30, :, 2]  # camera on +z looking at the plane z = 0
+    column = Wt[30, 30]
+    for k, s in enumerate(sdf):
+        if s <= -mu - 1e-6:
+            assert column[k] == 0
+        elif -mu + 1e-6 < s < -1.5 * vs - 1e-6:
+            assert column[k] == pytest.approx(0.1)
+            assert V[30, 30, k] == pytest.approx(s / mu, abs=1e-5)
+        elif -1.5 * vs + 1e-6 < s < mu:
+            assert column[k] == pytest.approx(2.0)
+    with pytest.raises(ValueError, match="behind_voxels"):
+        tsdf.TsdfConfig(behind_voxels=0.0)
+    with pytest.raises(ValueError, match="behind_weight"):
+        tsdf.TsdfConfig(behind_weight=0.0)
+    with pytest.raises(ValueError, match="min_cos"):
+        tsdf.TsdfConfig(min_cos=1.0)
+
+
+def _sheet_views(state, normal):
+    """Fuses a zero-thickness plane through the origin seen from both sides (3 views on the
+    +normal side, 2 on the other); its depth only where the rays hit the disc of radius 2 cm."""
+    rest = np.cross(normal, [0.0, 1.0, 0.0])
+    for k, (side, tilt) in enumerate([(1, 0.0), (1, 0.4), (1, -0.4), (-1, 0.3), (-1, -0.3)]):
+        direction = side * (np.cos(tilt) * normal + np.sin(tilt) * rest)
+        T = look_at(0.1 * direction, [0.0, 0.0, 0.0], up=(0.0, 1.0, 0.0))
+        depth = _plane_depth(T, np.zeros(3), normal)
+        rays = np.asarray(pixel_rays(K, H, W), np.float64) @ T[:3, :3].T
+        hit = T[:3, 3] + depth[..., None] * rays
+        mask = (depth > 0) & (np.linalg.norm(hit, axis=-1) < 0.02)
+        state = tsdf.integrate(state, depth, mask, K, T)
+    return state
+
+
+def test_narrow_behind_band_keeps_a_two_sided_sheet_close():
+    """A sheet seen from both sides: with the full band the two sides' "behind" samples cancel
+    each other's "in front" ones and the surface drifts towards the truncation; with a narrow
+    full-weight band it stays within about that band."""
+    normal = np.array([0.3, 0.1, 1.0]) / np.linalg.norm([0.3, 0.1, 1.0])
+    offsets = {}
+    for behind in (None, 1.5):
+        state = _sheet_views(tsdf.init(BOUNDS, 64, behind_voxels=behind, depth_slope=True), normal)
+        mesh = tsdf.extract_mesh(state)
+        central = np.linalg.norm(mesh.vertices, axis=1) < 0.012
+        assert central.sum() > 300
+        offsets[behind] = np.abs(mesh.vertices[central] @ normal) / float(state.voxel_size)
+    assert np.percentile(offsets[1.5], 99) < 1.6
+    assert np.percentile(offsets[None], 99) > np.percentile(offsets[1.5], 99)
+
+
+def test_case_table_is_consistent():
+    """Every triangle edge of a case crosses the sign change, every crossing edge is used, and
+    every edge of the case's surface is shared by exactly two of its triangles (closed loops
+    fanned) or lies on the cell's faces (where the neighbour continues it)."""
+    table = case_table()
+    assert table.shape == (256, 16) and np.all(table[0] == -1) and np.all(table[255] == -1)
+    for case in range(1, 255):
+        neg = np.array([(case >> c) & 1 for c in range(8)], bool)
+        crossing = {i for i, (a, b) in enumerate(_EDGES) if neg[a] != neg[b]}
+        tris = table[case][table[case] >= 0].reshape(-1, 3)
+        assert set(tris.reshape(-1).tolist()) == crossing
+        for tri in tris:
+            for e in tri:
+                a, b = _EDGES[e]
+                assert neg[a] != neg[b]
+        # orientation: the triangle normal (on edge midpoints) points from negative to positive
+        mid = np.array([(_CORNERS[a] + _CORNERS[b]) / 2 for a, b in _EDGES])
+        inside = _CORNERS[neg].mean(0)
+        for tri in tris:
+            p = mid[tri]
+            n = np.cross(p[1] - p[0], p[2] - p[0])
+            if np.linalg.norm(n) > 1e-9 and neg.sum() == 1:
+                assert np.dot(n, p.mean(0) - inside) > 0
+
+
+@pytest.fixture(scope="module")
+def fused_sphere():
+    from test_tsdf_render_mesh import _poses, _sphere_depth
+
+    state = tsdf.init(BOUNDS, 64)
+    for T in _poses():
+        z, hit, _ = _sphere_depth(K, H, W, T)
+        state = tsdf.integrate(state, z, hit, K, T)
+    return state
+
+
+def test_blocks_marching_cubes_matches_skimage(fused_sphere):
+    ours = tsdf.extract_mesh(fused_sphere, method="blocks")
+    ref = tsdf.extract_mesh(fused_sphere, method="skimage")
+    # the same vertices (one per crossed grid edge, at the same interpolated place) ...
+    a = np.unique(np.round(ours.vertices, 9), axis=0)
+    b = np.unique(np.round(ref.vertices, 9), axis=0)
+    assert len(a) == len(ours.vertices) and a.shape == b.shape
+    np.testing.assert_allclose(a, b, atol=1e-7)
+    # ... and the same closed, outward surface (ambiguous cells may be split differently)
+    assert ours.is_watertight and ours.is_winding_consistent
+    assert ours.volume > 0 and ours.area == pytest.approx(ref.area, rel=2e-3)
+    assert ours.volume == pytest.approx(ref.volume, rel=1e-3)
+    # area-weighted face normals: no worse than skimage's TSDF gradient (the projective TSDF of
+    # 10 views at 24 voxels per radius is itself tilted by several degrees)
+    def angle(mesh):
+        radial = mesh.vertices / np.linalg.norm(mesh.vertices, axis=1, keepdims=True)
+        return np.degrees(np.arccos(np.clip(np.sum(mesh.vertex_normals * radial, 1), -1, 1))).mean()
+
+    assert angle(ours) <= angle(ref)
+    with pytest.raises(ValueError, match="method"):
+        tsdf.extract_mesh(fused_sphere, method="lewiner")
