@@ -29,27 +29,36 @@ def _run(capture, gt, out, **kw):
     return pipeline.reconstruct(capture, out, config=CONFIG, ground_truth=gt, progress=False, write_views=False, **kw)
 
 
-def test_reconstruct_tiny_capture(tiny_capture, tmp_path):
+@pytest.fixture(scope="module")
+def full_run(tiny_capture, tmp_path_factory):
+    """One uninterrupted reconstruction, shared by the tests that inspect it (each run compiles
+    the per-view stages for these shapes, which dominates the suite's time)."""
     capture, gt = tiny_capture
-    res = _run(capture, gt, tmp_path / "a")
+    out = tmp_path_factory.mktemp("full")
+    return _run(capture, gt, out / "a"), out / "a"
+
+
+def test_reconstruct_tiny_capture(tiny_capture, full_run):
+    capture, gt = tiny_capture
+    res, out = full_run
     assert res.mesh is not None and len(res.mesh.vertices) > 100
     assert all(c == 0 for c in res.codes), res.codes
     assert np.all(np.isfinite(res.poses))
     for r in res.session.results:
         m = r.depth > 0
         assert np.all(np.isfinite(r.depth)) and m.any()
-    assert (tmp_path / "a" / "mesh.ply").is_file() and (tmp_path / "a" / "report.json").is_file()
-    # sanity, not accuracy (that is measured by benchmarks/bench_pipeline.py): the mesh lies on
-    # the object (median distance to the true surface well below the object's 4 cm radius)
+    assert (out / "mesh.ply").is_file() and (out / "report.json").is_file()
+    # sanity, not accuracy (that is measured by the demo report and evaluate/eval_pipeline_views.py):
+    # the mesh lies on the object (median distance to the true surface well below the object's 4 cm radius)
     import trimesh
 
     d = np.abs(trimesh.proximity.signed_distance(gt.mesh, res.mesh.vertices[::7]))
     assert np.median(d) < 0.01, np.median(d)
 
 
-def test_resume_gives_the_same_mesh(tiny_capture, tmp_path):
+def test_resume_gives_the_same_mesh(tiny_capture, full_run, tmp_path):
     capture, gt = tiny_capture
-    full = _run(capture, gt, tmp_path / "full")
+    full, _ = full_run
     part = _run(capture, gt, tmp_path / "part", max_views=3)
     assert part.mesh is None and len(part.names) == 3
     resumed = _run(capture, gt, tmp_path / "part", resume=True)
