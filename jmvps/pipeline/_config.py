@@ -90,7 +90,9 @@ class PipelineConfig:
             low-frequency shape error (measured on the default sculpture: 0.3-0.6° per pair even
             with oracle depth scales); the whole model averages those errors, so re-registering
             each view to it makes the views agree with each other (measured on the default
-            capture: F-score 0.54 after the pose graph, 0.66 after 3 rounds). View 0 stays fixed.
+            capture, mesh left in view 0's frame: F-score 0.13 with the incremental correction
+            only, 0.54 after the pose graph, 0.66 after 3 rounds; 0.81 after the report's rigid
+            trajectory alignment). View 0 stays fixed.
         seed: PRNG seed (MC dropout); same inputs and seed give the same mesh.
     """
 

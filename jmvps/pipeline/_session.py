@@ -220,9 +220,7 @@ class Session:
         else:
             prev = self._prev
             if cfg.track_against == "model":
-                ref = register.make_reference(np.where(np.isfinite(model_depth), model_depth, 0.0).astype(np.float32),
-                                              self.K, T_pred.astype(np.float32),
-                                              None if model_normals is None else np.asarray(model_normals, np.float32))
+                ref = self._model_reference(model_depth, model_normals, T_pred)
             else:  # the last fused view's refined depth, as the paper evaluates registration
                 ref = register.make_reference(prev["depth"], self.K, np.asarray(prev["T_world_cam"], np.float32))
             reg = register.register_view(
@@ -498,7 +496,7 @@ class Session:
         fused = [r for r in self.results if r.fused]
         if len(fused) > 2 and self.config.poses == "estimate":
             T = np.stack([r.T_world_cam for r in self.results])
-            codes = np.asarray([r.code if r.fused else max(r.code, 1) for r in self.results])
+            codes = np.asarray([r.code for r in self.results])
             depths = np.stack([r.depth for r in self.results])
             normals = np.stack([r.normals for r in self.results])
             cfg = posegraph.SequenceConfig(tracker=self.config.tracker)
@@ -515,14 +513,18 @@ class Session:
                         continue
                     T0 = np.asarray(r.T_world_cam, np.float32)
                     md, mn = tsdf.render(volume, self.K, T0, self.image_size)
-                    md = np.asarray(md)
-                    ref = register.make_reference(np.where(np.isfinite(md), md, 0.0).astype(np.float32), self.K, T0,
-                                                  np.asarray(mn, np.float32))
+                    ref = self._model_reference(np.asarray(md), mn, T0)
                     res = register.track(r.depth, self.K, ref, T0, config=icp, normals=np.asarray(r.normals, np.float32))
                     ok = int(res.code) == _SUCCESS and np.all(np.isfinite(np.asarray(res.T_world_cam)))
                     new.append(r._replace(T_world_cam=np.asarray(res.T_world_cam, np.float64)) if ok else r)
                 self.results = new
         return self.reintegrate([r.T_world_cam for r in self.results if r.fused])
+
+    def _model_reference(self, model_depth, model_normals, T):
+        """ICP reference from the model rendered at ``T`` (non-finite depth = no surface)."""
+        return register.make_reference(np.where(np.isfinite(model_depth), model_depth, 0.0).astype(np.float32),
+                                       self.K, np.asarray(T, np.float32),
+                                       None if model_normals is None else np.asarray(model_normals, np.float32))
 
     def reintegrate(self, poses):
         """A fresh volume with every fused view integrated at ``poses`` (same bounds)."""
