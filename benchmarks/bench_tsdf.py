@@ -1,18 +1,23 @@
-"""Per-frame TSDF integration time, mesh extraction time and peak memory vs Open3D.
+"""Per-frame TSDF integration time, mesh extraction time and peak memory vs Open3D, one run.
 
 Fuses the 36 ground-truth depth maps (250x250, f = 240 px) of a simulated capture of one mesh
-into a 512^3-equivalent volume, with ``jmvps.tsdf`` and with Open3D's ``VoxelBlockGrid`` at the
-same voxel size, truncation (4 voxels) and block size (8^3). The two run in alternating phases
-(all frames of one, then all frames of the other, several rounds), not frame by frame: their
-thread pools otherwise stall each other. Block activation: ours with every pixel (stride 1,
-every block crossed by a pixel's truncation segment) and with stride 4 (Open3D's own rule:
-every 4th pixel in rows and columns, 4 samples on its segment); ``ours_slope``: stride 1 with the
-depth slope and a 2-voxel behind band (the settings of ``evaluate/eval_tsdf.py``). Mesh
-extraction (wall and process CPU time; the default vectorised marching cubes and, beside it,
-``method="skimage"``) and a 250x250
-ray cast (Open3D: ``VoxelBlockGrid.ray_cast`` over all blocks; ours: ``jmvps.tsdf.render``) are timed warm. Peak memory of ours is measured
-in a fresh subprocess (``VmHWM``, the peak resident set, after 36 frames and a mesh extraction,
-beside the process after importing jax and jmvps).
+into a 512^3-equivalent volume over the first view's bounds (what the pipeline does), with
+``jmvps.tsdf`` and with Open3D's ``VoxelBlockGrid`` at the same voxel size, truncation
+(4 voxels) and block size (8^3), on the same depth frames. Variants of ours:
+
+- ``ours``: the library defaults (plain Curless & Levoy, every pixel activates blocks);
+- ``ours_normals``: the pipeline's volume (``fuse_normals=True``, the ground-truth normals fused
+  too; ``jmvps.pipeline`` integrates and renders every view with it);
+- ``ours_eval``: the settings of ``evaluate/eval_tsdf.py`` (depth slope, 2-voxel behind band).
+
+The methods run in alternating phases (all frames of one, then all frames of the next, several
+rounds), not frame by frame: their thread pools otherwise stall each other. Per frame: wall time
+and process CPU time (all threads) of one ``integrate`` call (ours: until the result is ready);
+the first frame of each phase is left out (ours: compiled before the timed rounds). Mesh
+extraction (wall and CPU; ours with the default and the other marching cubes back end) and one
+250x250 ray cast (ours: ``jmvps.tsdf.render``; Open3D's ``VoxelBlockGrid.ray_cast`` over all
+blocks is left out: it took minutes on the loaded 2-core machine) are timed warm. Peak memory: a fresh subprocess per method fuses the 36 frames and extracts the mesh and
+reports its peak resident set (``VmHWM``), beside the same figure right after the imports.
 
 Usage:
     python benchmarks/bench_tsdf.py [--mesh PATH] [--rounds 3]
@@ -28,94 +33,129 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 import time
 
-import jax
 import numpy as np
 
-from jmvps import sim, tsdf
+VARIANTS = {
+    "ours": {},
+    "ours_normals": {"fuse_normals": True},
+    "ours_eval": {"depth_slope": True, "behind_voxels": 2.0},
+}
 
 
-SLOPE = {"depth_slope": True, "behind_voxels": 2.0}  # the settings of evaluate/eval_tsdf.py
+def capture_frames(path):
+    """``K, depths, masks, normals, poses`` of the 36-view simulated capture of a mesh."""
+    from jmvps import sim
 
-
-def capture_depths(path):
     config = sim.SimConfig(led_ids=sim.select_leds(1), shadows=False)
     mesh = sim.load_mesh(path, radius=0.04)
     capture, gt = sim.simulate_capture(mesh, config, seed=0)
     depths = np.stack([v.depth for v in gt.views]).astype(np.float32)
     masks = np.stack([v.mask for v in gt.views])
+    normals = np.stack([v.normals for v in gt.views]).astype(np.float32)
     poses = np.stack([v.T_world_cam for v in gt.views])
-    return np.asarray(capture.K), depths, masks, poses
+    return np.asarray(capture.K), depths, masks, normals, poses
 
 
-def ours_phase(bounds, K, depths, masks, poses, stride, resolution, truncation, **fusion):
-    state = tsdf.init(bounds, resolution, truncation_voxels=truncation, touch_stride=stride, **fusion)
+def _timed(fn):
+    t0, c0 = time.perf_counter(), time.process_time()
+    out = fn()
+    return out, time.perf_counter() - t0, time.process_time() - c0
+
+
+def ours_phase(frames, bounds, resolution, truncation, fusion, *, frames_only=False):
+    """Fuses all frames with jmvps.tsdf; per-frame (wall, cpu) seconds, extraction and render times."""
+    import jax
+
+    from jmvps import tsdf
+
+    K, depths, masks, normals, poses = frames
+    state = tsdf.init(bounds, resolution, truncation_voxels=truncation, **fusion)
+    use_normals = state.config.fuse_normals
     times = []
-    for depth, mask, T in zip(depths, masks, poses):
-        t0 = time.perf_counter()
-        state = tsdf.integrate(state, depth, mask, K, T)
-        jax.block_until_ready(state.voxels)
-        times.append(time.perf_counter() - t0)
-    tsdf.extract_mesh(state)  # the first call compiles the pool slice for this block count
-    t_extract = {}
-    for method in ("skimage", "blocks"):  # blocks last: its mesh is the one counted
-        t0, c0 = time.perf_counter(), time.process_time()
-        mesh = tsdf.extract_mesh(state, method=method)
-        t_extract[method] = (time.perf_counter() - t0, time.process_time() - c0)
+    for i in range(len(depths)):
+        kw = {"normals": normals[i]} if use_normals else {}
+        state, t, c = _timed(lambda: jax.block_until_ready(tsdf.integrate(state, depths[i], masks[i], K, poses[i], **kw)))
+        times.append((t, c))
+    if frames_only:
+        return times, state
+    tsdf.extract_mesh(state)  # warm: the first call compiles the pool slice for this block count
+    extract = {}
+    for method in ("blocks", "skimage"):  # the default (skimage) last: its mesh is the one counted
+        mesh, t, c = _timed(lambda: tsdf.extract_mesh(state, method=method))
+        extract[method] = (t, c)
     jax.block_until_ready(tsdf.render(state, K, poses[-1], depths.shape[1:]))
-    t0 = time.perf_counter()
-    jax.block_until_ready(tsdf.render(state, K, poses[-1], depths.shape[1:]))
-    t_render = time.perf_counter() - t0
-    return times, t_extract, int(state.num_blocks), len(mesh.vertices), t_render
+    _, t_render, _ = _timed(lambda: jax.block_until_ready(tsdf.render(state, K, poses[-1], depths.shape[1:])))
+    return times, extract, t_render, int(state.num_blocks), len(mesh.vertices)
 
 
-def open3d_phase(voxel_size, K, depths, masks, poses, truncation):
+def open3d_phase(frames, voxel_size, truncation):
+    """The same with Open3D's VoxelBlockGrid (CPU)."""
     import open3d as o3d
     import open3d.core as o3c
 
+    K, depths, masks, _, poses = frames
     vbg = o3d.t.geometry.VoxelBlockGrid(
         attr_names=("tsdf", "weight"), attr_dtypes=(o3c.float32, o3c.float32), attr_channels=((1), (1)),
-        voxel_size=voxel_size, block_resolution=8, block_count=200000, device=o3c.Device("CPU:0"))
+        voxel_size=voxel_size, block_resolution=8, block_count=100000, device=o3c.Device("CPU:0"))
     intrinsic = o3c.Tensor(np.asarray(K, np.float64))
     images = [o3d.t.geometry.Image(o3c.Tensor(np.where(m, d, 0.0).astype(np.float32))) for d, m in zip(depths, masks)]
     extrinsics = [o3c.Tensor(np.linalg.inv(T)) for T in poses]
-    times = []
-    for image, extrinsic in zip(images, extrinsics):
-        t0 = time.perf_counter()
+
+    def step(image, extrinsic):
         blocks = vbg.compute_unique_block_coordinates(image, intrinsic, extrinsic, 1.0, 10.0, truncation)
         vbg.integrate(blocks, image, intrinsic, extrinsic, 1.0, 10.0, truncation)
-        times.append(time.perf_counter() - t0)
-    t0 = time.perf_counter()
-    mesh = vbg.extract_triangle_mesh()
-    t_extract = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    vbg.ray_cast(vbg.hashmap().key_tensor(), intrinsic, extrinsics[-1], depths.shape[2], depths.shape[1], ["depth", "normal"],
-                 1.0, 0.01, 10.0, 3.0, truncation)
-    t_render = time.perf_counter() - t0
-    return times, t_extract, int(vbg.hashmap().size()), int(mesh.vertex.positions.shape[0]), t_render
+
+    times = []
+    for image, extrinsic in zip(images, extrinsics):
+        _, t, c = _timed(lambda: step(image, extrinsic))
+        times.append((t, c))
+    mesh, t, c = _timed(vbg.extract_triangle_mesh)
+    extract = {"vbg": (t, c)}
+    t_render = float("nan")  # VoxelBlockGrid.ray_cast over all blocks: minutes on a loaded 2-core machine
+    return times, extract, t_render, int(vbg.hashmap().size()), int(mesh.vertex.positions.shape[0])
 
 
-_MEMORY_PROBE = r"""
-import sys, numpy as np, jax
+def _hwm_mb():
+    """Peak resident set of this process image, MB (``VmHWM``; exec resets it, unlike ru_maxrss)."""
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    return float("nan")
 
 
-def hwm_mb():  # peak resident set of this process image (VmHWM is reset by exec, ru_maxrss is not)
-    for line in open("/proc/self/status"):
-        if line.startswith("VmHWM:"):
-            return int(line.split()[1]) / 1024
+def memory_probe(data_path, method):
+    """Subprocess body: import, fuse every frame, extract; prints JSON of the peak RSS stages."""
+    d = np.load(data_path)
+    frames = (d["K"], d["depths"], d["masks"], d["normals"], d["poses"])
+    if method == "open3d":
+        import open3d  # noqa: F401
+
+        base = _hwm_mb()
+        out = open3d_phase(frames, float(d["voxel_size"]), float(d["truncation"]))
+    else:
+        import jax  # noqa: F401
+
+        from jmvps import tsdf  # noqa: F401
+
+        base = _hwm_mb()
+        out = ours_phase(frames, d["bounds"], int(d["resolution"]), float(d["truncation"]), VARIANTS[method])
+    print(json.dumps({"after_import_mb": base, "peak_rss_mb": _hwm_mb(), "vertices": out[-1]}))
 
 
-from jmvps import tsdf
-base = hwm_mb()
-d = np.load(sys.argv[1])
-state = tsdf.init(d["bounds"], int(sys.argv[2]), touch_stride=int(sys.argv[3]))
-for depth, mask, T in zip(d["depths"], d["masks"], d["poses"]):
-    state = tsdf.integrate(state, depth, mask, d["K"], T)
-after_fusion = hwm_mb()
-mesh = tsdf.extract_mesh(state)
-print(base, after_fusion, hwm_mb(), len(mesh.vertices))
-"""
+def _stats(values):
+    v = 1e3 * np.asarray(values)
+    return {"median": float(np.median(v)), "min": float(v.min()), "p90": float(np.percentile(v, 90))}
+
+
+def _uptime():
+    try:
+        return subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+    except OSError:
+        return ""
 
 
 def main():
@@ -124,83 +164,104 @@ def main():
     parser.add_argument("--resolution", type=int, default=512)
     parser.add_argument("--truncation", type=float, default=4.0)
     parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated subset of " + ",".join(VARIANTS))
+    parser.add_argument("--memory", default=None,
+                        help="comma-separated methods whose peak memory is probed (default: all run; '' = none)")
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "bench_tsdf.json"))
+    parser.add_argument("--memory-probe", nargs=2, metavar=("DATA", "METHOD"), help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.memory_probe:
+        return memory_probe(*args.memory_probe)
 
-    K, depths, masks, poses = capture_depths(args.mesh)
+    from jmvps import tsdf
+
+    variants = [v for v in args.variants.split(",") if v]
+    unknown = sorted(set(variants) - set(VARIANTS))
+    if unknown:
+        raise SystemExit(f"unknown variants {unknown}; choose from {sorted(VARIANTS)}")
+    load_start = os.getloadavg()
+    frames = capture_frames(args.mesh)
+    K, depths, masks, normals, poses = frames
     bounds = tsdf.bounds_from_depth(depths[0], masks[0], K, poses[0])
-    probe = tsdf.init(bounds, args.resolution)
-    voxel_size = float(probe.voxel_size)
-    del probe
-    ours_phase(bounds, K, depths[:2], masks[:2], poses[:2], 1, args.resolution, args.truncation)  # compile
-    ours_phase(bounds, K, depths[:2], masks[:2], poses[:2], 4, args.resolution, args.truncation)
-    ours_phase(bounds, K, depths[:2], masks[:2], poses[:2], 1, args.resolution, args.truncation, **SLOPE)
-    variants = (("ours_stride1", 1, {}), ("ours_stride4", 4, {}), ("ours_slope", 1, SLOPE))
-    runs = {"ours_stride1": [], "ours_stride4": [], "ours_slope": [], "open3d": []}
-    extract_cpu = {k: [] for k in runs}
-    extract_skimage = {k: [] for k in runs}
-    extract = {k: [] for k in runs}
-    render = {k: [] for k in runs}
-    blocks = {}
-    for _ in range(args.rounds):
-        for key, stride, fusion in variants:
-            t, te, nb, nv, tr = ours_phase(bounds, K, depths, masks, poses, stride, args.resolution, args.truncation,
-                                           **fusion)
-            runs[key] += t[1:]
-            extract[key].append(te["blocks"][0])
-            extract_cpu[key].append(te["blocks"][1])
-            extract_skimage[key].append(te["skimage"])
-            render[key].append(tr)
-            blocks[key] = (nb, nv)
-        t, te, nb, nv, tr = open3d_phase(voxel_size, K, depths, masks, poses, args.truncation)
-        runs["open3d"] += t[1:]
-        extract["open3d"].append(te)
-        render["open3d"].append(tr)
-        blocks["open3d"] = (nb, nv)
+    voxel_size = float(tsdf.init(bounds, args.resolution, block_capacity=1).voxel_size)
+    for key in variants:  # compile every variant before the timed rounds
+        short = tuple(x[:2] if x.ndim >= 3 else x for x in frames)
+        ours_phase(short, bounds, args.resolution, args.truncation, VARIANTS[key])
 
-    import tempfile
+    methods = variants + ["open3d"]
+    frame_t = {k: [] for k in methods}
+    frame_c = {k: [] for k in methods}
+    extract = {k: {} for k in methods}
+    render = {k: [] for k in methods}
+    sizes = {}
+    for round_ in range(args.rounds):
+        for key in methods:
+            print(f"round {round_ + 1}/{args.rounds}: {key}", file=sys.stderr, flush=True)
+            if key == "open3d":
+                times, ext, t_render, nb, nv = open3d_phase(frames, voxel_size, args.truncation)
+            else:
+                times, ext, t_render, nb, nv = ours_phase(frames, bounds, args.resolution, args.truncation, VARIANTS[key])
+            frame_t[key] += [t for t, _ in times[1:]]
+            frame_c[key] += [c for _, c in times[1:]]
+            for name, tc in ext.items():
+                extract[key].setdefault(name, []).append(tc)
+            render[key].append(t_render)
+            sizes[key] = {"blocks": nb, "vertices": nv}
 
     memory = {}
-    with tempfile.TemporaryDirectory() as tmp:
-        data = os.path.join(tmp, "depths.npz")
-        np.savez(data, bounds=bounds, depths=depths, masks=masks, poses=poses, K=K)
-        for stride in (1, 4):
-            out = subprocess.run([sys.executable, "-c", _MEMORY_PROBE, data, str(args.resolution), str(stride)],
-                                 capture_output=True, text=True, check=True).stdout.split()
-            base, fused, peak = float(out[0]), float(out[1]), float(out[2])
-            memory[f"ours_stride{stride}"] = {"peak_rss_mb": peak, "after_import_mb": base,
-                                              "peak_after_fusion_mb": fused, "tsdf_mb": peak - base}
+    probe = methods if args.memory is None else [m for m in args.memory.split(",") if m]
+    if probe:
+        with tempfile.TemporaryDirectory() as tmp:
+            data = os.path.join(tmp, "frames.npz")
+            np.savez(data, K=K, depths=depths, masks=masks, normals=normals, poses=poses, bounds=bounds,
+                     voxel_size=voxel_size, truncation=args.truncation, resolution=args.resolution)
+            for key in probe:
+                print(f"peak memory: {key}", file=sys.stderr, flush=True)
+                out = subprocess.run([sys.executable, os.path.abspath(__file__), "--memory-probe", data, key],
+                                     capture_output=True, text=True, check=True).stdout.strip().splitlines()[-1]
+                memory[key] = json.loads(out)
 
-    result = {"settings": vars(args) | {"voxel_size_mm": 1e3 * voxel_size, "image": list(depths.shape[1:])},
-              "per_frame_ms": {}, "extract_s": {}, "render_s": {k: float(np.median(v)) for k, v in render.items()},
-              "blocks_vertices": blocks, "memory": memory,
-              "cpu_count": os.cpu_count(), "load_average": os.getloadavg()}
-    o3d_median = float(np.median(runs["open3d"]))
-    for key, t in runs.items():
-        t = 1e3 * np.asarray(t)
-        result["per_frame_ms"][key] = {"median": float(np.median(t)), "min": float(t.min()), "p90": float(np.percentile(t, 90))}
-        result["extract_s"][key] = {"median": float(np.median(extract[key])), "min": float(np.min(extract[key]))}
-        if extract_cpu[key]:
-            result["extract_s"][key] |= {
-                "cpu_median": float(np.median(extract_cpu[key])),
-                "skimage_median": float(np.median([w for w, _ in extract_skimage[key]])),
-                "skimage_cpu_median": float(np.median([c for _, c in extract_skimage[key]]))}
-    for key in ("ours_stride1", "ours_stride4", "ours_slope"):
-        result["per_frame_ms"][key]["ratio_to_open3d_median"] = result["per_frame_ms"][key]["median"] / (1e3 * o3d_median)
-        result["per_frame_ms"][key]["ratio_to_open3d_min"] = (result["per_frame_ms"][key]["min"]
-                                                            / result["per_frame_ms"]["open3d"]["min"])
-    print(f"voxel {1e3 * voxel_size:.4f} mm ({args.resolution}^3 over the first view's bounds), "
-          f"image {depths.shape[1]}x{depths.shape[2]}, load average {os.getloadavg()[0]:.1f}")
-    for key in runs:
-        r, e = result["per_frame_ms"][key], result["extract_s"][key]
-        extra = f" ratio (median) {r['ratio_to_open3d_median']:.2f} (min) {r['ratio_to_open3d_min']:.2f}" if key != "open3d" else ""
-        print(f"{key:13s} integrate median {r['median']:7.1f} ms min {r['min']:7.1f} ms |"
-              f" extract median {e['median']:.2f} s" + (f" (cpu {e['cpu_median']:.2f} s; skimage {e['skimage_median']:.2f} s,"
-              f" cpu {e['skimage_cpu_median']:.2f} s)" if "cpu_median" in e else "") + f" | render {result['render_s'][key]:.2f} s |"
-              f" blocks {blocks[key][0]} vertices {blocks[key][1]}{extra}")
-    for key, m in memory.items():
-        print(f"{key:13s} peak RSS {m['peak_rss_mb']:.0f} MB (after import {m['after_import_mb']:.0f} MB, "
-              f"volume + extraction {m['tsdf_mb']:.0f} MB)")
+    result = {
+        "settings": {k: v for k, v in vars(args).items() if k != "memory_probe"}
+        | {"voxel_size_mm": 1e3 * voxel_size, "image": list(depths.shape[1:]), "frames": len(depths),
+           "variants": {k: VARIANTS[k] for k in variants}},
+        "per_frame_ms": {}, "per_frame_cpu_ms": {}, "extract_s": {}, "render_s": {}, "sizes": sizes,
+        "memory": memory, "cpu_count": os.cpu_count(), "load_average_start": load_start,
+        "load_average_end": os.getloadavg(), "uptime_end": _uptime(),
+    }
+    for key in methods:
+        result["per_frame_ms"][key] = _stats(frame_t[key])
+        result["per_frame_cpu_ms"][key] = _stats(frame_c[key])
+        result["render_s"][key] = None if np.isnan(render[key]).any() else float(np.median(render[key]))
+        result["extract_s"][key] = {
+            name: {"median": float(np.median([t for t, _ in v])), "min": float(np.min([t for t, _ in v])),
+                   "cpu_median": float(np.median([c for _, c in v]))} for name, v in extract[key].items()}
+    o3d_t, o3d_c = result["per_frame_ms"]["open3d"], result["per_frame_cpu_ms"]["open3d"]
+    for key in variants:
+        r, c = result["per_frame_ms"][key], result["per_frame_cpu_ms"][key]
+        r["ratio_to_open3d_median"] = r["median"] / o3d_t["median"]
+        r["ratio_to_open3d_min"] = r["min"] / o3d_t["min"]
+        c["ratio_to_open3d_median"] = c["median"] / o3d_c["median"]
+
+    print(f"{args.mesh}: voxel {1e3 * voxel_size:.4f} mm ({args.resolution}^3 over the first view's bounds), "
+          f"{len(depths)} frames {depths.shape[1]}x{depths.shape[2]}, {args.rounds} rounds, {os.cpu_count()} CPUs")
+    print(f"load average at start {load_start[0]:.1f}, at end {result['load_average_end'][0]:.1f}")
+    for key in methods:
+        r, c = result["per_frame_ms"][key], result["per_frame_cpu_ms"][key]
+        line = (f"{key:13s} integrate wall median {r['median']:7.1f} min {r['min']:7.1f} ms | cpu median "
+                f"{c['median']:7.1f} min {c['min']:7.1f} ms")
+        if key != "open3d":
+            line += (f" | ours/open3d wall median {r['ratio_to_open3d_median']:.2f} min {r['ratio_to_open3d_min']:.2f}"
+                     f" cpu median {c['ratio_to_open3d_median']:.2f}")
+        print(line)
+    for key in methods:
+        ext = " | ".join(f"{name} median {e['median']:.2f} s min {e['min']:.2f} s cpu {e['cpu_median']:.2f} s"
+                         for name, e in result["extract_s"][key].items())
+        mem = memory.get(key)
+        mem = f" | peak RSS {mem['peak_rss_mb']:.0f} MB (after import {mem['after_import_mb']:.0f} MB)" if mem else ""
+        rend = "" if result["render_s"][key] is None else f" | render {result['render_s'][key]:.3f} s"
+        print(f"{key:13s} extract {ext}{rend} | blocks {sizes[key]['blocks']}"
+              f" vertices {sizes[key]['vertices']}{mem}")
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out, "w") as f:
         json.dump(result, f, indent=2)

@@ -14,6 +14,11 @@ handle, an ear of suzanne) and so measures the bounds guess, not the fusion.
 Fusion settings: ``--depth-slope`` and ``--behind-voxels`` (``jmvps.tsdf.TsdfConfig``; by
 default on and 2 voxels, the settings for surfaces seen from both sides; ``--plain`` gives the
 library defaults, plain Curless & Levoy with nearest-pixel projective distances like Open3D).
+Extraction: ``--weight-threshold`` (default 0.5) meshes only cells whose 8 voxels have at least
+half the weight of one full-weight sample. With the behind band, voxels observed only by deep
+"behind" samples (weight ``behind_weight`` = 0.01 per view) are not trusted with the surface: on
+open meshes seen from inside (the teapot's and the beetle's open bottoms) a single grazing view
+from the other side otherwise flips a few of them and leaves bubbles ~mu behind the surface.
 
 Usage:
     python evaluate/eval_tsdf.py [--meshes DIR] [--resolution 512] [--samples 2000000]
@@ -88,6 +93,9 @@ def main():
     parser.add_argument("--bounds", choices=("all", "first"), default="all")
     parser.add_argument("--behind-voxels", type=float, default=2.0)
     parser.add_argument("--no-depth-slope", dest="depth_slope", action="store_false")
+    parser.add_argument("--front-weight", type=float, default=1.0)
+    parser.add_argument("--weight-threshold", type=float, default=0.5,
+                        help="extract_mesh weight_threshold: cells with a corner below it are not meshed")
     parser.add_argument("--plain", action="store_true", help="library defaults: no depth slope, full behind band")
     parser.add_argument("--only", default=None, help="comma-separated mesh names to evaluate")
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "eval_tsdf.json"))
@@ -96,6 +104,8 @@ def main():
     config = sim.SimConfig(led_ids=sim.select_leds(1), shadows=False)
     results = {"settings": vars(args) | {"sim": config.to_dict()}, "meshes": {}}
     fusion = {} if args.plain else {"depth_slope": args.depth_slope, "behind_voxels": args.behind_voxels}
+    if args.front_weight != 1.0:
+        fusion["front_weight"] = args.front_weight
     results["settings"]["fusion"] = fusion
     for path in sorted(glob.glob(os.path.join(args.meshes, "*.obj"))):
         name = os.path.splitext(os.path.basename(path))[0]
@@ -121,7 +131,7 @@ def main():
             jax.block_until_ready(state.voxels)
             times.append(time.perf_counter() - t0)
         t0, c0 = time.perf_counter(), time.process_time()
-        ours = tsdf.extract_mesh(state, method="blocks")
+        ours = tsdf.extract_mesh(state, method="blocks", weight_threshold=args.weight_threshold)
         t_mesh, c_mesh = time.perf_counter() - t0, time.process_time() - c0
         visibility = dict(depths=depths, masks=masks, K=K, T_world_cams=poses, tolerance=0.5e-3)
         row = {

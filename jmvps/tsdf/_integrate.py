@@ -12,7 +12,8 @@ where ``sdf = D(pi(x)) - z(x)`` is the projective signed distance along the came
 (``TsdfConfig``): ``depth_slope`` takes ``D`` at the voxel's sub-pixel position from the depth
 map's local slope and scales ``sdf`` to the distance normal to the local surface plane;
 ``behind_voxels`` gives samples deeper than that behind the surface ``behind_weight`` times the
-weight (a surface seen from both sides then stays within that depth of the truth). Voxels of the
+weight (a surface seen from both sides then stays within that depth of the truth);
+``front_weight`` weighs samples in front of the surface (``sdf > 0``) less. Voxels of the
 frame's blocks in free space (``sdf >= mu``) are carved to ``+1``; blocks not touched by this
 frame are left alone, and a band voxel whose block no centre-ray segment crosses (a block
 corner between two rays) waits for another frame: Open3D's ``VoxelBlockGrid`` behaves the same
@@ -277,6 +278,8 @@ def _update_rows(cfg, rows, feats, X, K, mu, has_weight, frame_weight):
     w = jnp.where(upd, feats[..., 1] if has_weight else frame_weight, 0.0)
     if cfg.full_weight_voxels < cfg.truncation_voxels:
         w = jnp.where(sdf > -mu * (cfg.full_weight_voxels / cfg.truncation_voxels), w, cfg.behind_weight * w)
+    if cfg.front_weight < 1:
+        w = jnp.where(sdf > 0, cfg.front_weight * w, w)
     val = jnp.minimum(sdf / mu, 1.0)
     T_old, W_old = rows[:, 0], rows[:, 1]
     W_sum = W_old + w

@@ -74,6 +74,12 @@ class TsdfConfig:
             the deep "behind" samples of one side no longer cancel the "in front" samples of the
             other, yet they still mark the inside of a solid as observed.
         behind_weight: relative weight of samples deeper than ``behind_voxels`` (in ``(0, 1]``).
+        front_weight: relative weight of samples in front of the surface (``sdf > 0``, in
+            ``(0, 1]``; 1 = Curless & Levoy). Below 1, near a sheet seen from both sides each
+            side's full-weight "behind" samples outweigh the other side's "in front" ones, which
+            keeps a face on both sides of the sheet; where only one side is seen (a solid) a voxel
+            gets samples of one sign and nothing changes. Measured (GT depths, 36 views): helps
+            the beetle (open shell seen from inside), costs the teapot recall; off by default.
         depth_slope: use the depth map's local slope (finite differences of neighbouring valid
             pixels, never across a depth jump): the depth is taken at the voxel's sub-pixel
             position (first order from its nearest pixel) instead of the nearest pixel's, and the
@@ -97,6 +103,7 @@ class TsdfConfig:
     touch_stride: int = 1
     behind_voxels: Optional[float] = None
     behind_weight: float = 0.01
+    front_weight: float = 1.0
     depth_slope: bool = False
     min_cos: float = 0.0
     fuse_normals: bool = False
@@ -120,6 +127,8 @@ class TsdfConfig:
             raise ValueError(f"min_cos must be in [0, 1), got {self.min_cos}")
         if not 0 < self.behind_weight <= 1:
             raise ValueError(f"behind_weight must be in (0, 1], got {self.behind_weight}")
+        if not 0 < self.front_weight <= 1:
+            raise ValueError(f"front_weight must be in (0, 1], got {self.front_weight}")
 
     @property
     def full_weight_voxels(self) -> float:

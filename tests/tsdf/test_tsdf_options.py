@@ -102,6 +102,49 @@ def test_behind_band_weights():
         tsdf.TsdfConfig(min_cos=1.0)
 
 
+def test_front_weight_scales_samples_in_front():
+    """Samples in front of the surface (sdf > 0) get front_weight times the weight; the band
+    behind it keeps the full weight and the deep samples behind_weight times it."""
+    T = look_at([0.0, 0.0, 0.1], [0.0, 0.0, 0.0], up=(0.0, 1.0, 0.0))
+    depth = np.full((H, W), 0.1, np.float32)
+    state = tsdf.init(BOUNDS, 64, behind_voxels=1.5, behind_weight=0.05, front_weight=0.25)
+    state = tsdf.integrate(state, depth, np.ones((H, W), bool), K, T, weight=2.0)
+    V, Wt = _dense(state)
+    vs = float(state.voxel_size)
+    mu = state.config.truncation_voxels * vs
+    sdf = _centres(state)[30, 30, :, 2]
+    checked = 0
+    for k, s in enumerate(sdf):
+        if -mu + 1e-6 < s < -1.5 * vs - 1e-6:
+            assert Wt[30, 30, k] == pytest.approx(0.1)
+        elif -1.5 * vs + 1e-6 < s < -1e-6:
+            assert Wt[30, 30, k] == pytest.approx(2.0)
+        elif 1e-6 < s < mu:
+            assert Wt[30, 30, k] == pytest.approx(0.5)
+            assert V[30, 30, k] == pytest.approx(s / mu, abs=1e-5)
+            checked += 1
+    assert checked >= 3
+    with pytest.raises(ValueError, match="front_weight"):
+        tsdf.TsdfConfig(front_weight=0.0)
+    with pytest.raises(ValueError, match="front_weight"):
+        tsdf.TsdfConfig(front_weight=1.5)
+
+
+def test_weight_threshold_skips_cells_with_a_light_corner():
+    """extract_mesh meshes a cell only if all 8 of its voxels have weight above the threshold:
+    a plane fused once with weight 2 (the behind band 1.5 voxels, deeper samples 0.1) keeps its
+    surface up to a threshold just below 2 and loses it at 2."""
+    T = look_at([0.0, 0.0, 0.1], [0.0, 0.0, 0.0], up=(0.0, 1.0, 0.0))
+    depth = np.full((H, W), 0.1, np.float32)
+    state = tsdf.init(BOUNDS, 64, behind_voxels=1.5, behind_weight=0.05)
+    state = tsdf.integrate(state, depth, np.ones((H, W), bool), K, T, weight=2.0)
+    for method in ("skimage", "blocks"):
+        kept = tsdf.extract_mesh(state, weight_threshold=1.9, method=method)
+        assert len(kept.faces) > 100
+        assert np.max(np.abs(kept.vertices[:, 2])) < float(state.voxel_size)
+        assert len(tsdf.extract_mesh(state, weight_threshold=2.0, method=method).faces) == 0
+
+
 def _sheet_views(state, normal):
     """Fuses a zero-thickness plane through the origin seen from both sides (3 views on the
     +normal side, 2 on the other); its depth only where the rays hit the disc of radius 2 cm."""
