@@ -5,9 +5,12 @@ Two steps, run in the background on a shared CPU:
     nice -n 10 python train/train_lcnet.py render --out /tmp/lcnet_data.npz
     nice -n 10 python train/train_lcnet.py fit --data /tmp/lcnet_data.npz --out jmvps/weights/lcnet.msgpack
 
-``render`` draws procedural objects (``make_object("blob" | "sculpture", seed)``), random
-materials and random light sets (``jmvps.lights.render_light_sample``); the validation split uses
-other shape seeds and another material stream. The shared third-party meshes are never used.
+``render`` draws procedural objects (``make_object("blob" | "sculpture", seed)``, and with
+``--objects`` also the extra non-star-shaped, thin, holed, open and low-poly kinds of
+``jmvps.sim._shapes_extra``), random materials and random light sets
+(``jmvps.lights.render_light_sample``); the validation split uses other shape seeds and another
+material stream. The shared third-party meshes are never used. ``fit --init`` fine-tunes saved
+weights; ``--extra-val`` reports further held-out sets.
 ``fit`` trains with Adam 5e-4 halved every ``--halve-every`` epochs (paper: 5 of 20) and reports
 held-out errors after each epoch (``--log`` JSON).
 """
@@ -16,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 import jax
@@ -27,28 +31,43 @@ from jmvps.metrics import light_direction_error, light_intensity_error
 VAL_SEED_OFFSET = 1_000_000
 
 
+def _make_mesh(name, seed):
+    """``make_object`` for its names (blob, sculpture), else the extra training shapes."""
+    from jmvps.sim import OBJECTS, make_object
+    from jmvps.sim._shapes_extra import make_extra_object
+
+    return make_object(name, seed) if name in OBJECTS else make_extra_object(name, seed)
+
+
 def render(args):
-    from jmvps.sim import make_object, random_material
+    from jmvps.sim import random_material
 
     net = lights.LCNetConfig(input_size=args.input_size)
     scene = lights.LightSetConfig(num_lights=args.num_lights)
+    objects = tuple(args.objects) if args.objects else scene.objects
     out = {}
     t0 = time.time()
     for split, count, offset in (("train", args.num_train, 0), ("val", args.num_val, VAL_SEED_OFFSET)):
         samples = []
         mesh_index = 0
+        t_split = time.time()
         while len(samples) < count:
+            if split == "train" and time.time() - t_split > 60 * args.max_minutes:
+                print(f"train: stopped by --max-minutes at {len(samples)} samples", flush=True)
+                break
             seed = offset + mesh_index
-            name = scene.objects[mesh_index % len(scene.objects)]
-            mesh = make_object(name, seed)
+            name = objects[mesh_index % len(objects)]
+            mesh = _make_mesh(name, seed)
             rng = np.random.default_rng([seed, 7 if split == "train" else 11])
             for _ in range(args.views_per_mesh):
                 s = lights.render_light_sample(rng, mesh, random_material(rng), scene, net)
                 if s is not None and len(samples) < count:
                     samples.append(s)
             mesh_index += 1
-            if mesh_index % 50 == 0:
+            if mesh_index % 100 == 0:
                 print(f"{split}: {len(samples)}/{count} samples, {mesh_index} meshes, {time.time() - t0:.0f} s", flush=True)
+        if not samples:
+            continue
         out[f"{split}_images"] = np.stack([s.images for s in samples])
         out[f"{split}_mask"] = np.stack([s.mask for s in samples])
         out[f"{split}_dirs"] = np.stack([s.directions for s in samples])
@@ -92,6 +111,10 @@ def fit(args):
     key = jax.random.PRNGKey(args.seed)
     key, init_key = jax.random.split(key)
     params = lights.init_lcnet(init_key, config)
+    if args.init:  # fine-tune: start from saved weights (same width and input size)
+        params, init_config = lights.load_weights(args.init)
+        if (init_config.width, init_config.input_size) != (config.width, config.input_size):
+            raise SystemExit(f"--init weights have width {init_config.width}, input {init_config.input_size}; expected {config.width}, {config.input_size}")
     opt_state = optimizer.init(params)
     step = lights.make_train_step(config, optimizer)
     rng = np.random.default_rng(args.seed)
@@ -128,6 +151,8 @@ def fit(args):
                 done = True
                 break
         val = evaluate(params, config, data, "val")
+        for path in args.extra_val:
+            val[os.path.basename(path)] = evaluate(params, config, _load(path), "val")
         entry = {"epoch": epoch, "steps": (epoch * steps_per_epoch + s + 1), "train_loss": float(np.mean(losses)), "wall_s": time.time() - t0, "val": val}
         log["epochs"].append(entry)
         print(json.dumps(entry), flush=True)
@@ -140,11 +165,19 @@ def fit(args):
             break
 
 
+def _load(path):
+    return dict(np.load(path))
+
+
 def validate(args):
-    data = dict(np.load(args.data))
     params, config = lights.load_weights(args.weights)
-    res = evaluate(params, config, data, "val", variants=tuple(args.variants))
+    res = {}
+    for path in [args.data, *args.extra_val]:
+        res[os.path.basename(path)] = evaluate(params, config, _load(path), "val", variants=tuple(args.variants))
     print(json.dumps(res, indent=1))
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump({"weights": args.weights, "val": res}, f, indent=1)
 
 
 def main():
@@ -157,6 +190,8 @@ def main():
     r.add_argument("--num-lights", type=int, default=8)
     r.add_argument("--views-per-mesh", type=int, default=3)
     r.add_argument("--input-size", type=int, default=128)
+    r.add_argument("--max-minutes", type=float, default=float("inf"), help="stop rendering the train split after this wall time")
+    r.add_argument("--objects", nargs="*", default=None, help="shape kinds cycled over meshes (default blob sculpture; extra: union flat handle open lowpoly)")
     f = sub.add_parser("fit", help="train LCNet on a rendered set")
     f.add_argument("--data", default="/tmp/lcnet_data.npz")
     f.add_argument("--out", default="jmvps/weights/lcnet.msgpack")
@@ -170,9 +205,13 @@ def main():
     f.add_argument("--light-probs", default="0.25,0.75")
     f.add_argument("--max-minutes", type=float, default=35.0)
     f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--init", default=None, help="fine-tune from these weights instead of a random init")
+    f.add_argument("--extra-val", nargs="*", default=[], help="further .npz sets whose val split is reported per epoch")
     v = sub.add_parser("val", help="held-out errors of saved weights for several decodes")
     v.add_argument("--data", default="/tmp/lcnet_data.npz")
     v.add_argument("--weights", default="jmvps/weights/lcnet.msgpack")
+    v.add_argument("--extra-val", nargs="*", default=[], help="further .npz sets whose val split is evaluated")
+    v.add_argument("--out", default=None, help="write the figures as JSON")
     v.add_argument("--variants", nargs="*", default=["expectation", "argmax", "expectation+sym", "argmax+sym"])
     args = p.parse_args()
     {"render": render, "fit": fit, "val": validate}[args.cmd](args)
