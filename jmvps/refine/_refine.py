@@ -70,7 +70,8 @@ class RefineConfig:
             low-confidence regions.
         solver: the linear / L-BFGS solver settings.
         crop_to_mask: with concrete inputs, solve :func:`refine_depth` on the mask's bounding box
-            (sides rounded up to 32 px; each new box shape compiles once). Same minimiser.
+            (a square of side rounded up to 32 px, capped by the frame; each new box size
+            compiles once, its position does not). Same minimiser.
     """
 
     confidence_floor: float = 1e-2
@@ -217,15 +218,17 @@ _BOX_STEP = 32  # crop sides are multiples of this (few distinct shapes, hence f
 
 
 def _mask_box(mask, shape):
-    """Static crop ``(v0, u0, h, w)`` covering the mask, sides rounded up to ``_BOX_STEP``, or None
-    when that would not be smaller than the frame."""
+    """Crop ``(v0, u0, h, w)`` covering the mask (square, sides rounded up to ``_BOX_STEP``, capped
+    by the frame), or None when that would not be smaller than the frame."""
     H, W = shape
     m = np.asarray(mask).astype(bool)
     if not m.any():
         return None
     vs, us = np.nonzero(m.any(axis=1))[0], np.nonzero(m.any(axis=0))[0]
-    h = min(H, -(-(int(vs[-1]) - int(vs[0]) + 1) // _BOX_STEP) * _BOX_STEP)
-    w = min(W, -(-(int(us[-1]) - int(us[0]) + 1) // _BOX_STEP) * _BOX_STEP)
+    # square sides on a ladder of multiples of _BOX_STEP (each side capped by the frame): a
+    # capture's views then share a handful of box sizes, i.e. of compilations
+    side = -(-max(int(vs[-1]) - int(vs[0]) + 1, int(us[-1]) - int(us[0]) + 1) // _BOX_STEP) * _BOX_STEP
+    h, w = min(H, side), min(W, side)
     if h * w >= H * W:
         return None
     return min(int(vs[0]), H - h), min(int(us[0]), W - w), h, w
@@ -247,19 +250,27 @@ def _on_mask_box(fn, arrays, **static):
     box = _mask_box(mask, (H, W))
     if box is None:
         return fn(*arrays, **static)
-    return _solve_on_box(*arrays, fn=fn, box=box, static=tuple(sorted(static.items())))
-
-
-@functools.partial(jax.jit, static_argnames=("fn", "box", "static"))
-def _solve_on_box(depth_prior, normals, confidence, mask, K, *, fn, box, static):
-    """Crop, solve and pad back in one compiled call (no per-array dispatches on the host)."""
-    H, W = mask.shape
     v0, u0, h, w = box
-    crop = lambda a: None if a is None else jnp.asarray(a)[v0:v0 + h, u0:u0 + w]  # noqa: E731
+    return _solve_on_box(*arrays, np.int32(v0), np.int32(u0), fn=fn, size=(h, w), static=tuple(sorted(static.items())))
+
+
+@functools.partial(jax.jit, static_argnames=("fn", "size", "static"))
+def _solve_on_box(depth_prior, normals, confidence, mask, K, v0, u0, *, fn, size, static):
+    """Crop, solve and pad back in one compiled call (no per-array dispatches on the host). The
+    box's offset ``(v0, u0)`` is traced, so one compilation serves every box of the same size."""
+    H, W = mask.shape
+    h, w = size
+
+    def crop(a):
+        if a is None:
+            return None
+        a = jnp.asarray(a)
+        return jax.lax.dynamic_slice(a, (v0, u0) + (0,) * (a.ndim - 2), (h, w) + a.shape[2:])
+
     K = jnp.asarray(K)
     Kc = K.at[0, 2].add(-u0 * K[2, 2]).at[1, 2].add(-v0 * K[2, 2])
     out = fn(crop(depth_prior), crop(normals), crop(confidence), crop(mask), Kc, **dict(static))
-    pad = lambda a: jnp.pad(a, ((v0, H - v0 - h), (u0, W - u0 - w)))  # noqa: E731
+    pad = lambda a: jax.lax.dynamic_update_slice(jnp.zeros((H, W), a.dtype), a, (v0, u0))  # noqa: E731
     return out._replace(depth=pad(out.depth), log_depth=pad(out.log_depth), confidence=pad(out.confidence))
 
 
@@ -275,7 +286,8 @@ def refine_depth(depth_prior, normals, confidence, mask, K, config: RefineConfig
     Pure, jittable (``config`` static), vmappable over views, and differentiable w.r.t.
     ``depth_prior``, ``normals``, ``confidence`` (implicit adjoint). See the module docstring for
     the exact discretisation. Called with concrete arrays (not under jit/vmap/grad), it solves on
-    the mask's bounding box (sides rounded up to 32 pixels) and pads the result back to the frame:
+    the mask's bounding box (a square, side rounded up to 32 pixels) and pads the result back to
+    the frame:
     the same minimiser, ~1.5-2x faster for a typical object (:func:`_on_mask_box`).
 
     Args:

@@ -171,3 +171,30 @@ def test_concrete_mask_solves_on_its_box_and_matches_full_frame():
     assert np.linalg.norm(d_b - d_f) / np.linalg.norm(d_f) < AGREE32
     assert np.all(np.asarray(boxed.depth)[~mask] == 0)
     np.testing.assert_allclose(np.asarray(boxed.confidence), np.asarray(full.confidence), **TOL[np.float32])
+
+
+def test_mask_box_moving_object_compiles_once():
+    """The box's position is traced: the same object at another place in the frame reuses the
+    compiled solve (the pipeline's masks move from view to view)."""
+    from jmvps.geometry import intrinsics
+    H, W = 64, 80
+    K = np.asarray(intrinsics(70.0, 66.0, 40.3, 31.7))
+    v, u = np.mgrid[:H, :W]
+    n = np.broadcast_to(np.asarray([0.1, -0.05, -1.0], np.float32) / np.float32(np.sqrt(1.0125)), (H, W, 3))
+    c = R.RefineConfig(solver=R.SolverConfig(tol=1e-6))
+    outs = []
+    for cv, cu in [(20, 25), (40, 52), (22, 50)]:
+        mask = ((v - cv) / 11.0) ** 2 + ((u - cu) / 13.0) ** 2 < 1
+        box = R._refine._mask_box(mask, (H, W))
+        assert box is not None and box[2:] == (32, 32)
+        prior = np.where(mask, 0.3, 0.0).astype(np.float32)
+        lam = np.where(mask, 0.9, 0.0).astype(np.float32)
+        before = R._refine._solve_on_box._cache_size()
+        out = R.refine_depth(prior, n, lam, mask, K, c)
+        outs.append((mask, np.asarray(out.depth)))
+        if len(outs) > 1:
+            assert R._refine._solve_on_box._cache_size() == before, "a moved box recompiled"
+        # same minimiser as the full-frame (traced) solve, at every position
+        full = jax.jit(lambda d: R.refine_depth(d, n, lam, mask, K, c))(prior)
+        np.testing.assert_allclose(np.asarray(out.depth), np.asarray(full.depth), rtol=1e-4, atol=1e-6)
+        assert np.all(np.asarray(out.depth)[~mask] == 0)
