@@ -18,9 +18,12 @@ output finite and positive inside the mask.
 
 from __future__ import annotations
 
+import functools
+
 from typing import NamedTuple
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -112,6 +115,13 @@ def align_depth_prior(prior_inv_depth, reference_depth, mask, *, robust: bool = 
         ref = eqx.error_if(ref, jnp.any(bad_ref), "reference_depth has NaN or negative values inside the mask")
     elif np.asarray(bad_ref).any():
         raise ValueError(f"reference_depth has {int(np.asarray(bad_ref).sum())} NaN or negative values inside the mask")
+    return _fit_prior(p, ref, mask, robust=bool(robust), iterations=int(iterations), tukey_c=float(tukey_c),
+                      max_depth=float(max_depth))
+
+
+@functools.partial(jax.jit, static_argnames=("robust", "iterations", "tukey_c", "max_depth"))
+def _fit_prior(p, ref, mask, *, robust, iterations, tukey_c, max_depth):
+    """The fit of :func:`align_depth_prior` in one compiled call (inputs validated)."""
     valid = mask & (ref > 0)
     y = jnp.where(valid, 1.0 / jnp.where(valid, ref, 1.0), 0.0)
     p0 = jnp.where(mask, p, 0.0)

@@ -17,6 +17,8 @@ say (the normals); the paper aligns with "the rig's known stand-off" and leaves 
 
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from ..geometry import check_intrinsics, normals_to_log_depth_gradients, pixel_rays
@@ -29,6 +31,18 @@ def _pair_terms(p, mask):
     mu = mask[:, 1:] & mask[:, :-1]
     mv = mask[1:, :] & mask[:-1, :]
     return mu, mv
+
+
+_PAIR_BLOCK = 8192
+
+
+@jax.jit
+def _pair_cost(r, dp, pp, gg, ww):
+    """Unnormalised cost of every candidate ``r`` (robust: squared misfit capped at 0.01)."""
+    def one(rk):
+        e = -dp / (pp + rk) - gg
+        return jnp.sum(ww * jnp.minimum(e**2, 0.01))
+    return jax.lax.map(one, r, batch_size=16)
 
 
 def align_with_normals(prior_inv_depth, normals, confidence, mask, K, standoff: float = None, *,
@@ -76,23 +90,23 @@ def align_with_normals(prior_inv_depth, normals, confidence, mask, K, standoff: 
     cos = np.abs(np.sum(np.asarray(normals, np.float64) * rays, -1)) / np.linalg.norm(rays, axis=-1)
     lam = np.where(valid, np.clip(np.asarray(confidence, np.float64), 0, 1) * cos**2, 0.0)
     mu, mv = _pair_terms(p, valid)
-    du, dv = p[:, 1:] - p[:, :-1], p[1:, :] - p[:-1, :]
-    gu = 0.5 * (g[:, 1:, 0] + g[:, :-1, 0])
-    gv = 0.5 * (g[1:, :, 1] + g[:-1, :, 1])
-    wu = np.minimum(lam[:, 1:], lam[:, :-1])[mu]
-    wv = np.minimum(lam[1:, :], lam[:-1, :])[mv]
-    pu = 0.5 * (p[:, 1:] + p[:, :-1])[mu]
-    pv = 0.5 * (p[1:, :] + p[:-1, :])[mv]
-    du, dv, gu, gv = du[mu], dv[mv], gu[mu], gv[mv]
     pmin, pmed = float(pm.min()), float(np.median(pm))
     if pmin + max_ratio * abs(pmed) <= 0:
         raise ValueError("prior_inv_depth must have a positive median inside the mask")
+    # the pairs of both directions, padded (weight 0, p = median) to a multiple of _PAIR_BLOCK:
+    # few distinct shapes, hence few compilations of the cost
+    dp = np.concatenate([(p[:, 1:] - p[:, :-1])[mu], (p[1:, :] - p[:-1, :])[mv]])
+    pp = np.concatenate([0.5 * (p[:, 1:] + p[:, :-1])[mu], 0.5 * (p[1:, :] + p[:-1, :])[mv]])
+    gg = np.concatenate([0.5 * (g[:, 1:, 0] + g[:, :-1, 0])[mu], 0.5 * (g[1:, :, 1] + g[:-1, :, 1])[mv]])
+    ww = np.concatenate([np.minimum(lam[:, 1:], lam[:, :-1])[mu], np.minimum(lam[1:, :], lam[:-1, :])[mv]])
+    n = max(-(-len(dp) // _PAIR_BLOCK), 1) * _PAIR_BLOCK
+    pad = lambda a, fill: np.concatenate([a, np.full(n - len(a), fill)]).astype(np.float32)  # noqa: E731
+    terms = (pad(dp, 0.0), pad(pp, pmed), pad(gg, 0.0), pad(ww, 0.0))
+    wsum = max(float(ww.sum()), 1e-12)
 
     def cost(r):
         # grad log z = -grad p / (p + r) (midpoint value of p for the pair)
-        eu = -du[None] / (pu[None] + r[:, None]) - gu[None]
-        ev = -dv[None] / (pv[None] + r[:, None]) - gv[None]
-        return (np.sum(wu * np.minimum(eu**2, 0.01), 1) + np.sum(wv * np.minimum(ev**2, 0.01), 1)) / max(wu.sum() + wv.sum(), 1e-12)
+        return np.asarray(_pair_cost(jnp.asarray(r, jnp.float32), *terms), np.float64) / wsum
 
     lo = -pmin + 1e-3 * abs(pmed)
     hi = max_ratio * abs(pmed)

@@ -43,6 +43,10 @@ class PipelineConfig:
             mean of ``log e``). Without it the intensities come from the light estimate as seen
             from the object's centre, which a partial depth map places a few mm off: that biases
             every normal by ~1-3° (measured on the sculpture, ground-truth lights).
+        calibration_stride: the intensity calibration uses every ``calibration_stride``-th pixel
+            in each direction (it fits 8 numbers; measured on two demo views: log intensities
+            within 0.09 % / 0.16 % of the full-resolution calibration at stride 2 / 3, 4x / 10x
+            faster; the views themselves differ by ~0.2 %).
         photometric_scale: later views: fix the scale of the refined depth by the inverse-square
             law. The calibrated LEDs keep one absolute intensity scale for the whole capture, so
             the albedo a view computes at a surface point grows with the square of the distance
@@ -101,6 +105,7 @@ class PipelineConfig:
     light_iterations: int = 2
     led_mu: float = 1.0
     calibrate_intensities: bool = True
+    calibration_stride: int = 2
     photometric_scale: bool = True
     normals_method: str = "sparse"
     num_samples: int = 10
@@ -123,6 +128,8 @@ class PipelineConfig:
         drifts = ("none", "incremental", "global", "incremental+global")
         if self.drift not in drifts:
             raise ValueError(f"PipelineConfig.drift must be one of {drifts}, got {self.drift!r}")
+        if not (isinstance(self.calibration_stride, int) and self.calibration_stride >= 1):
+            raise ValueError(f"PipelineConfig.calibration_stride must be an int >= 1, got {self.calibration_stride!r}")
         if not (isinstance(self.model_rounds, int) and self.model_rounds >= 0):
             raise ValueError(f"PipelineConfig.model_rounds must be an int >= 0, got {self.model_rounds!r}")
 

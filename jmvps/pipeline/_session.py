@@ -32,6 +32,7 @@ the same mesh.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import time
@@ -49,6 +50,7 @@ from .. import posegraph, refine, register, tsdf
 from ..geometry import check_intrinsics
 from ..io import CaptureView, ViewGroundTruth
 from ._config import PipelineConfig
+from ..normals._least_squares import solve_sym3
 from ._models import Models
 
 __all__ = ["ViewResult", "Session", "InvalidViewError"]
@@ -322,7 +324,7 @@ class Session:
                                         jnp.asarray(d, jnp.float32), jnp.asarray(self.K), ref)
         log_e = None
         if cfg.calibrate_intensities and images is not None:
-            cal = normals_mod.calibrate_intensities(jnp.asarray(images), lights, jnp.asarray(mask))
+            cal = normals_mod.calibrate_intensities(*_subsample_for_calibration(images, lights, mask, cfg.calibration_stride))
             log_e = np.log(np.asarray(cal.intensities, np.float64))
             log_e -= log_e.mean()
             # the LEDs are rig constants: pool this view's calibration with the earlier stops'
@@ -613,25 +615,41 @@ class Session:
         return s
 
 
+def _subsample_for_calibration(images, lights, mask, stride: int):
+    """Every ``stride``-th pixel in each direction of the images, the mask and the light model's
+    depth, with the intrinsics of that grid (pixel ``u' = u / stride``: ``fx' = fx / stride``,
+    ``cx' = cx / stride``), so the light vectors are exactly those of the sampled pixels."""
+    s = int(stride)
+    K = np.asarray(lights.K, np.float32).copy()
+    K[:2] /= s
+    sub = lights._replace(depth=jnp.asarray(np.asarray(lights.depth)[::s, ::s]), K=jnp.asarray(K))
+    return jnp.asarray(np.asarray(images)[:, ::s, ::s]), sub, jnp.asarray(np.asarray(mask)[::s, ::s])
+
+
 def _albedo_map(images, lights, normals, mask, *, min_shading: float = 0.2, dark: float = 0.05):
     """Per-pixel Lambertian albedo ``|b|`` of the least-squares ``I_k = e_k(x) l_k(x) . b`` over the
     observations that are lit (``n . l_k > min_shading`` for the given normals) and bright; 0 where
-    fewer than 3 (host numpy). The magnitude of ``b`` is insensitive to a first-harmonic error of
-    the LED intensities (that tilts ``b``), unlike a per-LED ratio."""
-    d, gain = (np.asarray(a, np.float64) for a in normals_mod.pixel_lights(lights, mask.shape))
-    shade = np.einsum("hwlc,hwc->hwl", d, np.asarray(normals, np.float64))
-    obs = np.moveaxis(np.asarray(images, np.float64), 0, -1)
+    fewer than 3 (host numpy ``(H, W)`` float32). The magnitude of ``b`` is insensitive to a
+    first-harmonic error of the LED intensities (that tilts ``b``), unlike a per-LED ratio."""
+    return np.asarray(_albedo_map_jit(jnp.asarray(images, jnp.float32), lights, jnp.asarray(normals, jnp.float32),
+                                      jnp.asarray(mask, bool), float(min_shading), float(dark)))
+
+
+@functools.partial(jax.jit, static_argnums=(4, 5))
+def _albedo_map_jit(images, lights, normals, mask, min_shading, dark):
+    d, gain = normals_mod.pixel_lights(lights, mask.shape)
+    shade = jnp.einsum("hwlc,hwc->hwl", d, normals)
+    obs = jnp.moveaxis(images, 0, -1)
     ok = (shade > min_shading) & (obs >= dark * obs.max(-1, keepdims=True)) & mask[..., None]
-    w = ok.astype(np.float64)
+    w = ok.astype(jnp.float32)
     A = gain[..., None] * d
-    M = np.einsum("hwl,hwli,hwlj->hwij", w, A, A)
-    r = np.einsum("hwl,hwli,hwl->hwi", w, A, obs)
+    M = jnp.einsum("hwl,hwli,hwlj->hwij", w, A, A)
+    r = jnp.einsum("hwl,hwli,hwl->hwi", w, A, obs)
     good = ok.sum(-1) >= 3
-    M[~good] = np.eye(3)
-    with np.errstate(all="ignore"):
-        b = np.linalg.solve(M + 1e-12 * np.trace(M, axis1=-2, axis2=-1)[..., None, None] * np.eye(3), r[..., None])[..., 0]
-    rho = np.linalg.norm(b, axis=-1)
-    return np.where(good & np.isfinite(rho), rho, 0.0).astype(np.float32)
+    M = jnp.where(good[..., None, None], M, jnp.eye(3))
+    b, _ = solve_sym3(M, r, ridge=1e-7)
+    rho = jnp.linalg.norm(b, axis=-1)
+    return jnp.where(good & jnp.isfinite(rho), rho, 0.0)
 
 
 def _num(x):
