@@ -14,7 +14,10 @@ from ..register import IcpConfig, TrackerConfig
 #: median depth error after the best global scale 0.74 / 0.37 / 0.08 / 0.04 mm for
 #: ``prior_scale`` 1 / 0.1 / 0.03 / 0.01 (view 0) and 0.85 / 0.26 / 0.06 / 0.04 mm (view 9);
 #: the prior's low-frequency error survives ``prior_scale = 1``.
-DEFAULT_REFINE = RefineConfig(prior_scale=0.03)
+#: The pipeline solves on the whole frame (``crop_to_mask=False``): one compilation for the
+#: capture, where a crop compiles once per box size (several seconds each; the full-frame solve
+#: of a 250² view costs ~4 ms more than the crop, ``benchmarks/bench_refine.py``).
+DEFAULT_REFINE = RefineConfig(prior_scale=0.03, crop_to_mask=False)
 #: Frame-to-model ICP with a scale for the live depth (shape from normals is known up to scale).
 DEFAULT_TRACKER = TrackerConfig(icp=IcpConfig(estimate_scale=True))
 

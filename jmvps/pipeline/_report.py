@@ -90,6 +90,9 @@ def write_outputs(out: Path, session, mesh, gt, gt_by_name, skipped, *, wall_tim
                                    for s, v in tim.items()}
     totals = [sum(r.timings.get(s, 0.0) for s in STAGES) for r in results]
     report["timing_per_view_s"]["total"] = dict(first=float(totals[0]), median=float(np.median(totals[later])))
+    # XLA compilations per view (the first two views compile the stages; later ones should not)
+    report["compilations"] = dict(count=[int(r.timings.get("compiles", -1)) for r in results],
+                                  seconds=[float(r.timings.get("compile_s", float("nan"))) for r in results])
 
     gt_views = [gt_by_name.get(r.name) for r in results]
     if gt is not None and all(v is not None for v in gt_views):
@@ -184,4 +187,11 @@ def _markdown(r: dict) -> str:
     lines += ["", "## Time per view (s)", "", "| stage | first view | median of later views |", "| --- | --- | --- |"]
     for k, v in r["timing_per_view_s"].items():
         lines.append(f"| {k} | {v['first']:.3f} | {v['median']:.3f} |")
+    comp = r.get("compilations")
+    if comp and comp["count"] and min(comp["count"]) >= 0:
+        c, sec = comp["count"], comp["seconds"]
+        later = c[2:]
+        lines += ["", f"- XLA compilations: first view {c[0]} ({sec[0]:.1f} s)"
+                      + (f", second {c[1]} ({sec[1]:.1f} s)" if len(c) > 1 else "")
+                      + (f", later views {sum(later)} in all ({sum(sec[2:]):.1f} s; {sum(x > 0 for x in later)} of {len(later)} views compiled)" if later else "")]
     return "\n".join(lines) + "\n"

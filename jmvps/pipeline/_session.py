@@ -49,6 +49,7 @@ from .. import normals as normals_mod
 from .. import posegraph, refine, register, tsdf
 from ..geometry import check_intrinsics
 from ..io import CaptureView, ViewGroundTruth
+from ._compiles import CompileCounter
 from ._config import PipelineConfig
 from ..normals._least_squares import solve_sym3
 from ._models import Models
@@ -141,7 +142,19 @@ class Session:
 
     # ------------------------------------------------------------------ per view
     def process(self, view: CaptureView, gt: Optional[ViewGroundTruth] = None) -> ViewResult:
-        """Runs one stop through every stage and fuses it when registration succeeds."""
+        """Runs one stop through every stage and fuses it when registration succeeds.
+
+        ``ViewResult.timings`` also holds ``compiles`` (XLA compilations during the view) and
+        ``compile_s`` (their seconds): from the third view on (the first two compile the
+        first-view and the tracking paths) both are 0 when the shapes stay the same."""
+        with CompileCounter() as cc:
+            res = self._process(view, gt)
+        res.timings["compiles"] = float(cc.count)
+        res.timings["compile_s"] = cc.seconds
+        self._checkpoint(res)
+        return res
+
+    def _process(self, view: CaptureView, gt: Optional[ViewGroundTruth]) -> ViewResult:
         cfg = self.config
         t = len(self.results)
         images = np.asarray(view.images, np.float32)
@@ -275,7 +288,6 @@ class Session:
         if fused and cfg.drift in ("incremental", "incremental+global") and t > 0 and cfg.poses == "estimate":
             self._incremental_drift()
         timings["drift"] = time.perf_counter() - t0
-        self._checkpoint(res)
         return self.results[-1]
 
     # ------------------------------------------------------------------ stages

@@ -56,6 +56,32 @@ def test_reconstruct_tiny_capture(tiny_capture, full_run):
     assert np.median(d) < 0.01, np.median(d)
 
 
+def test_compile_counter_counts_jit_and_eager_compilations():
+    import jax
+    import jax.numpy as jnp
+
+    f = jax.jit(lambda x: jnp.sin(x) * 3.0 + 1.0)
+    a, b = np.ones(7, np.float32), np.ones(9, np.float32)  # host arrays: no eager op compiles
+    with pipeline.CompileCounter() as c:
+        f(a), f(a)
+    assert c.count == 1 and c.seconds > 0
+    with pipeline.CompileCounter() as c2:
+        f(a)
+        f(b)  # a new shape compiles again
+    assert c2.count == 1 and c.count == 1  # the first counter stopped at its block's end
+
+
+def test_no_recompilation_from_the_third_view_on(full_run):
+    """Every stage reuses its compiled programs once the first view (no model yet) and the second
+    (first registration) have run: a new mask, pose or depth per view must not change a shape."""
+    res, out = full_run
+    counts = [r.timings["compiles"] for r in res.session.results]
+    assert all(c == 0 for c in counts[2:]), counts
+    import json
+
+    assert json.loads((out / "report.json").read_text())["compilations"]["count"] == [int(c) for c in counts]
+
+
 def test_resume_gives_the_same_mesh(tiny_capture, full_run, tmp_path):
     capture, gt = tiny_capture
     full, _ = full_run
