@@ -1,0 +1,103 @@
+"""Per-view time of the incremental pipeline, stage by stage (issue 8 target: <= 0.3 s median per
+view after compilation; whole 36-view object <= 30 s including compilation).
+
+Simulates the built-in default capture (``jmvps simulate`` defaults: sculpture, 250x250, 8 LEDs,
+smooth path) or reads ``--capture``, and runs :class:`jmvps.pipeline.Session` with the default
+:class:`jmvps.pipeline.PipelineConfig` over the first ``--views`` stops, then optionally the
+end-of-capture correction and the mesh (``--finish``). Prints per stage the first view (which
+compiles), the second (first registration, compiles the tracking path) and the median / minimum
+of the later views, the XLA compilations per view (:class:`jmvps.pipeline.CompileCounter`), and the
+process CPU time per view; with the load average before and after (the CPU may be shared).
+
+Usage:
+    python benchmarks/bench_pipeline.py [--views 8] [--capture DIR] [--finish]
+
+Writes ``benchmarks/results/bench_pipeline.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import pathlib
+import platform
+import time
+
+import numpy as np
+
+OUT = pathlib.Path(__file__).parent / "results" / "bench_pipeline.json"
+STAGES = ("lights", "depth_prior", "normals", "refine", "register", "fusion", "drift")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--views", type=int, default=8, help="stops to process (default 8)")
+    ap.add_argument("--capture", default=None, help="capture folder (default: simulate the built-in object)")
+    ap.add_argument("--finish", action="store_true", help="also time the end-of-capture correction and the mesh")
+    ap.add_argument("--out", default=str(OUT))
+    args = ap.parse_args(argv)
+
+    from jmvps import io, pipeline, sim
+
+    load0 = os.getloadavg()
+    if args.capture is None:
+        cfg = dataclasses.replace(sim.SimConfig(), num_stops=args.views)
+        mesh = sim.make_object("sculpture", seed=0, radius=cfg.object_radius)
+        cap, gt = sim.simulate_capture(mesh, cfg, seed=0, progress=False)
+    else:
+        cap, gt = io.read_capture(args.capture), io.read_ground_truth(args.capture)
+    views = list(cap.views)[: args.views]
+    gts = [None] * len(views) if gt is None else list(gt.views)[: args.views]
+    config = pipeline.PipelineConfig()
+    t_start = time.perf_counter()
+    models = pipeline.load_models(config)
+    session = pipeline.Session(cap.K, cap.image_size, config, models, led_positions=cap.led_positions)
+    rows = []
+    for v, g in zip(views, gts):
+        t0, c0 = time.perf_counter(), time.process_time()
+        r = session.process(v, g)
+        rows.append(dict(view=v.name, wall_s=time.perf_counter() - t0, cpu_s=time.process_time() - c0, code=int(r.code),
+                         compiles=int(r.timings["compiles"]), compile_s=float(r.timings["compile_s"]),
+                         stages={s: float(r.timings.get(s, 0.0)) for s in STAGES}))
+        print(f"view {v.name}: {rows[-1]['wall_s']:.2f} s (cpu {rows[-1]['cpu_s']:.2f} s), "
+              f"{rows[-1]['compiles']} compilations ({rows[-1]['compile_s']:.1f} s), code {r.code}", flush=True)
+    finish_s = None
+    if args.finish:
+        t0 = time.perf_counter()
+        session.finish()
+        finish_s = time.perf_counter() - t0
+    total_s = time.perf_counter() - t_start
+    load1 = os.getloadavg()
+
+    later = rows[2:] if len(rows) > 2 else rows[-1:]
+    summary = {}
+    print(f"\n{'stage':<12} {'first':>8} {'second':>8} {'median later':>13} {'min later':>10}")
+    for s in STAGES + ("total",):
+        get = (lambda r: r["wall_s"]) if s == "total" else (lambda r, s=s: r["stages"][s])
+        vals = [get(r) for r in later]
+        summary[s] = dict(first=get(rows[0]), second=get(rows[1]) if len(rows) > 1 else None,
+                          median_later=float(np.median(vals)), min_later=float(np.min(vals)))
+        sec = summary[s]["second"]
+        print(f"{s:<12} {summary[s]['first']:8.3f} {sec if sec is None else round(sec, 3):>8} "
+              f"{summary[s]['median_later']:13.3f} {summary[s]['min_later']:10.3f}")
+    cpu_later = float(np.median([r["cpu_s"] for r in later]))
+    comp_later = [r["compiles"] for r in later]
+    print(f"\nlater views: median CPU {cpu_later:.2f} s per view, compilations {comp_later}")
+    if finish_s is not None:
+        print(f"end of capture (correction + mesh): {finish_s:.1f} s")
+    print(f"whole run ({len(rows)} views{' + finish' if finish_s is not None else ''}, incl. compilation and model "
+          f"loading): {total_s:.1f} s; load average {load0[0]:.2f} -> {load1[0]:.2f} on {os.cpu_count()} CPUs")
+    out = dict(views=rows, summary=summary, cpu_median_later_s=cpu_later, finish_s=finish_s, total_s=total_s,
+               load_before=load0, load_after=load1, cpus=os.cpu_count(), machine=platform.processor() or platform.machine(),
+               image_size=list(cap.image_size), config=config.to_dict())
+    path = pathlib.Path(args.out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(out, indent=1))
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,282 @@
+"""The paper's pipeline experiments on our simulated captures (issue 8), and evaluate/RESULTS.md.
+
+One subcommand per experiment, ``all`` runs them in turn; every reconstruction is a
+:func:`jmvps.pipeline.reconstruct` run whose ``report.json`` gives the figures (mesh in the frame
+of the ground-truth trajectory after the rigid trajectory alignment; F-score at 0.5 mm and
+Chamfer-L1 against the surface the views saw). Each experiment writes
+``evaluate/results/tables/<name>.json``; ``results`` (also run by ``all``) turns every JSON found
+there, plus the component evaluations in ``evaluate/results/*.json``, into ``evaluate/RESULTS.md``
+with the command that made each table.
+
+Experiments (paper table / figure):
+
+- ``table1``: F-score per object: ours (no drift correction), ours + IBA (incremental
+  sliding-window pose graph), ours + MVR (global correction at the end), with Table 2's timing per
+  object and per frame and Fig. 4 / Appendix C's per-frame pose errors;
+- ``table4``: predicted (LCNet, pooled) vs ground-truth lights, Chamfer and F per object;
+- ``table5``: 0-3 uncontrolled external lights;
+- ``table6``: 3-8 LEDs fired;
+- ``fig6a``: fusing the refined depths vs the raw aligned priors (``refine_mode="prior_only"``);
+- ``fig6b``: smooth / square / zigzag trajectories.
+(Fig. 5b, the uncertainty ablation, is ``evaluate/eval_refine.py``; it is listed in RESULTS.md.)
+
+Objects: the shared meshes (``--meshes``, never used for training) and the sphere, each with a
+material preset in the spirit of DiLiGenT-MV (:data:`MATERIALS`). ``--quick`` runs every
+experiment small (fewer views, smaller images, coarser TSDF) to check the machinery; its figures
+are marked as such in RESULTS.md.
+
+Usage:
+    python evaluate/eval_tables.py all [--quick] [--objects bunny spot ...]
+    python evaluate/eval_tables.py table1 --objects sphere --views 12
+    python evaluate/eval_tables.py results
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import glob
+import json
+import os
+import pathlib
+import shlex
+import shutil
+import sys
+import time
+
+import numpy as np
+
+HERE = pathlib.Path(__file__).resolve().parent
+TABLES = HERE / "results" / "tables"
+RESULTS_MD = HERE / "RESULTS.md"
+MESH_DIR = "/work/shared/data/meshes"
+#: material preset per object, in the spirit of DiLiGenT-MV (matte, glossy and metallic objects)
+MATERIALS = {"sphere": "matte", "stanford-bunny": "matte", "spot": "glossy", "suzanne": "glossy",
+             "beetle": "glossy", "teapot": "metallic"}
+EXPERIMENTS = ("table1", "table4", "table5", "table6", "fig6a", "fig6b")
+
+
+def _objects(args):
+    names = args.objects or (["sphere"] + sorted(pathlib.Path(p).stem for p in glob.glob(os.path.join(args.meshes, "*.obj"))))
+    return names
+
+
+def _mesh(name, args, radius):
+    from jmvps import sim
+
+    if name in ("sphere", "sculpture", "blob"):
+        return sim.make_object(name, seed=0, radius=radius)
+    path = os.path.join(args.meshes, name + ".obj")
+    if not os.path.isfile(path):
+        raise SystemExit(f"{path}: no such mesh (pass --meshes DIR or a built-in name)")
+    return sim.load_mesh(path, radius=radius)
+
+
+def _sim_config(args, **kw):
+    from jmvps import sim
+
+    d = sim.SimConfig()
+    H = W = args.size
+    f = d.fx * args.size / min(d.image_size)
+    return dataclasses.replace(d, image_size=(H, W), fx=f, fy=f, cx=(W - 1) / 2.0, cy=(H - 1) / 2.0,
+                               num_stops=args.views, **kw)
+
+
+def _pipeline_config(args, **kw):
+    from jmvps.pipeline import PipelineConfig
+
+    return PipelineConfig(tsdf_resolution=args.resolution, num_samples=args.samples, **kw)
+
+
+def _reconstruct(name, args, tag, *, sim_kw=None, config_kw=None, resume_from=None):
+    """One simulated capture of ``name`` reconstructed; returns the report's figures."""
+    from jmvps import pipeline, sim
+
+    sim_cfg = _sim_config(args, material=MATERIALS.get(name, "matte"), **(sim_kw or {}))
+    mesh = _mesh(name, args, sim_cfg.object_radius)
+    capture, gt = sim.simulate_capture(mesh, sim_cfg, seed=args.seed, progress=False)
+    out = pathlib.Path(args.work) / f"{name}-{tag}"
+    if resume_from is not None:  # same per-view stages, another end-of-capture stage
+        if out.exists():
+            shutil.rmtree(out)
+        shutil.copytree(resume_from / "checkpoint", out / "checkpoint")
+    t0 = time.perf_counter()
+    res = pipeline.reconstruct(capture, out, config=_pipeline_config(args, **(config_kw or {})), ground_truth=gt,
+                               progress=args.progress, write_views=False, resume=resume_from is not None)
+    wall = time.perf_counter() - t0
+    r = res.report
+    m = r.get("mesh_metrics", {})
+    t = r["timing_per_view_s"]
+    row = dict(object=name, tag=tag, material=sim_cfg.material if isinstance(sim_cfg.material, str) else "custom",
+               views=len(capture.views), fused=r["num_fused"], fscore=m.get("fscore"), precision=m.get("precision"),
+               recall=m.get("recall"), chamfer_mm=m.get("chamfer_l1_mm"), wall_s=wall,
+               per_view_median_s=t["total"]["median"], first_view_s=t["total"]["first"], mesh_s=r["mesh_extraction_s"],
+               stages_median_s={k: v["median"] for k, v in t.items() if k != "total"},
+               rotation_deg=r.get("pose", {}).get("rotation_deg"), translation_mm=r.get("pose", {}).get("translation_mm"),
+               light_error_deg=r.get("lights", {}).get("direction_error_deg"), ard=r.get("depth", {}).get("ard_refined"))
+    print(f"  {name:>15s} {tag:<18s} F {_f(row['fscore'])}  Chamfer {_f(row['chamfer_mm'])} mm  "
+          f"{row['fused']}/{row['views']} fused  {wall:.0f} s", flush=True)
+    return row, out
+
+
+def _f(x, nd=3):
+    return "-" if x is None else f"{x:.{nd}f}"
+
+
+def _save(name, rows, args):
+    TABLES.mkdir(parents=True, exist_ok=True)
+    settings = dict(views=args.views, size=args.size, resolution=args.resolution, samples=args.samples, seed=args.seed,
+                    quick=args.quick, command="python evaluate/eval_tables.py " + " ".join(shlex.quote(a) for a in sys.argv[1:]))
+    (TABLES / f"{name}.json").write_text(json.dumps(dict(settings=settings, rows=rows), indent=1))
+    print(f"wrote {TABLES / (name + '.json')}")
+
+
+def run_table1(args):
+    rows = []
+    for name in _objects(args):
+        ours, out = _reconstruct(name, args, "ours", config_kw=dict(drift="none"))
+        mvr, _ = _reconstruct(name, args, "ours+MVR", config_kw=dict(drift="global"), resume_from=out)
+        iba, _ = _reconstruct(name, args, "ours+IBA", config_kw=dict(drift="incremental"))
+        rows += [ours, iba, mvr]
+    _save("table1", rows, args)
+
+
+def run_table4(args):
+    rows = []
+    for name in _objects(args):
+        for lights in ("lcnet", "ground_truth"):
+            row, _ = _reconstruct(name, args, f"lights={lights}", config_kw=dict(lights=lights, drift=args.drift))
+            rows.append(row)
+    _save("table4", rows, args)
+
+
+def run_table5(args):
+    rows = []
+    for name in _objects(args)[:1] if not args.objects else _objects(args):
+        for k in range(4):
+            row, _ = _reconstruct(name, args, f"external={k}", sim_kw=dict(external_lights=k), config_kw=dict(drift=args.drift))
+            rows.append(row)
+    _save("table5", rows, args)
+
+
+def run_table6(args):
+    from jmvps import sim
+
+    rows = []
+    for name in _objects(args)[:1] if not args.objects else _objects(args):
+        for n in range(3, 9):
+            row, _ = _reconstruct(name, args, f"leds={n}", sim_kw=dict(led_ids=sim.select_leds(n)), config_kw=dict(drift=args.drift))
+            rows.append(row)
+    _save("table6", rows, args)
+
+
+def run_fig6a(args):
+    rows = []
+    for name in _objects(args)[:1] if not args.objects else _objects(args):
+        for mode in ("eq3", "prior_only"):
+            row, _ = _reconstruct(name, args, f"fuse={mode}", config_kw=dict(refine_mode=mode, drift=args.drift))
+            rows.append(row)
+    _save("fig6a", rows, args)
+
+
+def run_fig6b(args):
+    rows = []
+    for name in _objects(args)[:1] if not args.objects else _objects(args):
+        for traj in ("smooth", "square", "zigzag"):
+            row, _ = _reconstruct(name, args, f"trajectory={traj}", sim_kw=dict(trajectory=traj), config_kw=dict(drift=args.drift))
+            rows.append(row)
+    _save("fig6b", rows, args)
+
+
+# ---------------------------------------------------------------------------------- RESULTS.md
+def _table(headers, rows):
+    lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
+    lines += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    return lines
+
+
+def _section(title, data, body):
+    s = data["settings"]
+    note = " **(quick settings: machinery check, not the paper's protocol)**" if s.get("quick") else ""
+    return [f"## {title}", "", f"`{s['command']}` — {s['views']} views, {s['size']}² px, TSDF {s['resolution']}, "
+            f"S = {s['samples']}{note}", ""] + body + [""]
+
+
+def write_results(args=None):
+    lines = ["# jmvps — results of the paper's experiments on simulated captures", "",
+             "Generated by `python evaluate/eval_tables.py results` from `evaluate/results/tables/*.json` "
+             "(pipeline experiments, `python evaluate/eval_tables.py all`) and the component evaluations in "
+             "`evaluate/results/*.json`. F-score at 0.5 mm and Chamfer-L1 (mm) against the ground-truth surface "
+             "seen by at least one view, mesh in the frame of the ground-truth trajectory after a rigid "
+             "trajectory alignment. Missing sections have not been run yet.", ""]
+    load = lambda n: json.loads((TABLES / f"{n}.json").read_text()) if (TABLES / f"{n}.json").is_file() else None  # noqa: E731
+    d = load("table1")
+    if d:
+        by = {}
+        for r in d["rows"]:
+            by.setdefault(r["object"], {})[r["tag"]] = r
+        body = _table(["object", "material", "ours", "ours + IBA", "ours + MVR", "Chamfer ours + MVR (mm)"],
+                      [[o, t["ours"]["material"], _f(t.get("ours", {}).get("fscore")), _f(t.get("ours+IBA", {}).get("fscore")),
+                        _f(t.get("ours+MVR", {}).get("fscore")), _f(t.get("ours+MVR", {}).get("chamfer_mm"))] for o, t in by.items()])
+        lines += _section("Table 1 — F-score per object", d, body)
+        body = _table(["object", "first view (s)", "median per view (s)", "mesh (s)", "whole run (s)", "slowest stage (median s)"],
+                      [[o, _f(t["ours"]["first_view_s"], 1), _f(t["ours"]["per_view_median_s"], 2), _f(t["ours"]["mesh_s"], 1),
+                        _f(t["ours"]["wall_s"], 0),
+                        "{} {:.2f}".format(*max(t["ours"]["stages_median_s"].items(), key=lambda kv: kv[1]))] for o, t in by.items()])
+        lines += _section("Table 2 — timing (run \"ours\")", d, body)
+        body = _table(["object", "variant", "max rotation (deg)", "mean rotation (deg)", "max translation (mm)", "mean translation (mm)"],
+                      [[r["object"], r["tag"], _f(max(r["rotation_deg"]), 2), _f(float(np.mean(r["rotation_deg"])), 2),
+                        _f(max(r["translation_mm"]), 2), _f(float(np.mean(r["translation_mm"])), 2)]
+                       for r in d["rows"] if r.get("rotation_deg")])
+        lines += _section("Fig. 4 / Appendix C — pose error over the frames (per-frame values in table1.json)", d, body)
+    for name, title, key in (("table4", "Table 4 — predicted vs ground-truth lights", "tag"),
+                             ("table5", "Table 5 — uncontrolled external lights", "tag"),
+                             ("table6", "Table 6 — number of LEDs fired", "tag"),
+                             ("fig6a", "Fig. 6a — fusing refined depths vs raw aligned priors", "tag"),
+                             ("fig6b", "Fig. 6b — trajectories", "tag")):
+        d = load(name)
+        if d:
+            body = _table(["object", "setting", "F-score", "Chamfer (mm)", "fused", "light error (deg)", "depth ARD"],
+                          [[r["object"], r[key], _f(r["fscore"]), _f(r["chamfer_mm"]), f"{r['fused']}/{r['views']}",
+                            _f(r["light_error_deg"], 2), _f(r["ard"], 4)] for r in d["rows"]])
+            lines += _section(title, d, body)
+    comp = [("lights.json", "Light estimation (issue 3)", "python evaluate/eval_lights.py"),
+            ("normals.json", "Normals per material family (issue 4)", "python evaluate/eval_normals.py"),
+            ("normals_led_ablation.json", "Normals, LED-count ablation (Table 6, normals only)", "python evaluate/eval_normals.py"),
+            ("refine_ard.json", "Fig. 5b — uncertainty ablation, depth ARD (issue 5)", "python evaluate/eval_refine.py"),
+            ("eval_tsdf.json", "TSDF fusion of ground-truth depths vs Open3D (issue 6)", "python evaluate/eval_tsdf.py"),
+            ("eval_pose.json", "Registration and pose graph on ground-truth depths (issue 7)", "python evaluate/eval_pose.py")]
+    lines += ["## Component evaluations", "", "Figures in these files; the command that writes each:", ""]
+    for f, title, cmd in comp:
+        if (HERE / "results" / f).is_file():
+            lines.append(f"- {title}: `evaluate/results/{f}` — `{cmd}`")
+    RESULTS_MD.write_text("\n".join(lines) + "\n")
+    print(f"wrote {RESULTS_MD}")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("experiment", choices=EXPERIMENTS + ("all", "results"))
+    ap.add_argument("--objects", nargs="*", default=None, help="object names (shared mesh stems or built-ins); default: sphere + all shared meshes")
+    ap.add_argument("--meshes", default=MESH_DIR)
+    ap.add_argument("--views", type=int, default=36)
+    ap.add_argument("--size", type=int, default=250, help="image side in pixels")
+    ap.add_argument("--resolution", type=int, default=512, help="TSDF voxels along the longest side")
+    ap.add_argument("--samples", type=int, default=10, help="MC-dropout samples")
+    ap.add_argument("--drift", default="incremental+global", help="drift correction of the ablations (default: the CLI's)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--quick", action="store_true", help="8 views, 128² px, TSDF 192, S = 4 (a machinery check)")
+    ap.add_argument("--work", default="/tmp/jmvps_eval_tables", help="folder for the reconstructions")
+    ap.add_argument("--progress", action="store_true")
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.views, args.size, args.resolution, args.samples = min(args.views, 8), min(args.size, 128), min(args.resolution, 192), min(args.samples, 4)
+    todo = EXPERIMENTS if args.experiment == "all" else (() if args.experiment == "results" else (args.experiment,))
+    for name in todo:
+        print(f"== {name}", flush=True)
+        globals()[f"run_{name}"](args)
+    write_results(args)
+
+
+if __name__ == "__main__":
+    main()
