@@ -26,7 +26,7 @@ import jax
 import numpy as np
 
 from jmvps.metrics import confidence_error_spearman, normal_angular_error
-from jmvps.normals import DistantLights, NearLights, estimate_normals
+from jmvps.normals import DistantLights, NearLights, estimate_normals, load_pretrained
 from jmvps.sim import SimConfig, load_mesh, select_leds, simulate_views
 
 MESH_DIR = pathlib.Path("/work/shared/data/meshes")
@@ -64,10 +64,12 @@ def main(argv=None):
     ap.add_argument("--num-samples", type=int, default=10)
     ap.add_argument("--cnnps-pixels", type=int, default=500)
     ap.add_argument("--cnnps-lights", nargs="+", default=["gt_near"], help="light kinds CNN-PS is run with")
+    ap.add_argument("--sparse-weights", default=None, help="directory with sparsenet.{msgpack,json} (default: the shipped weights)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="evaluate/results/normals.json")
     args = ap.parse_args(argv)
 
+    sparse_net = load_pretrained("sparsenet", args.sparse_weights) if args.sparse_weights else None
     predict = _predicted_lights() if "predicted" in args.lights else None
     light_kinds = [k for k in args.lights if k != "predicted" or predict is not None]
     rng = np.random.default_rng(args.seed)
@@ -108,6 +110,8 @@ def main(argv=None):
                             key, k = jax.random.split(key)
                             t0 = time.perf_counter()
                             extra = {"method": "sparse", "ls_gate": None} if method == "sparse_net" else {"method": method}
+                            if extra["method"] == "sparse" and sparse_net is not None:
+                                extra["net"] = sparse_net
                             n, conf = estimate_normals(view.images, lt, m, key=k, K=K, num_samples=args.num_samples, **extra)
                             dt = time.perf_counter() - t0
                             err = normal_angular_error(np.asarray(n)[m], gt.normals[m])

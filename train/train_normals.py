@@ -14,7 +14,7 @@ import dataclasses
 import json
 import sys
 
-from jmvps.normals import WEIGHTS_DIR, TrainConfig, default_data_config, save_pretrained, train_network
+from jmvps.normals import WEIGHTS_DIR, TrainConfig, default_data_config, load_pretrained, save_pretrained, train_network
 
 
 def main(argv=None):
@@ -28,9 +28,13 @@ def main(argv=None):
     ap.add_argument("--max-seconds", type=float, default=TrainConfig.max_seconds)
     ap.add_argument("--dense-fraction", type=float, default=None, help="CNN-PS: fraction of dense-light samples")
     ap.add_argument("--val-num", type=int, default=None)
+    ap.add_argument("--family-probs", nargs=3, type=float, default=None, metavar=("DIFFUSE", "GLOSSY", "METALLIC"),
+                    help="mix of the training materials' families (default: that of default_data_config)")
     ap.add_argument("--width", type=int, default=None, help="sparsenet: set-encoder width")
     ap.add_argument("--hidden", type=int, default=None, help="sparsenet: trunk output width")
     ap.add_argument("--head-hidden", type=int, default=None, help="sparsenet: MC-dropout head width")
+    ap.add_argument("--init", default=None, help="directory of <model>.msgpack/.json to fine-tune from (same arch)")
+    ap.add_argument("--rotations", type=int, default=1, help="sparsenet: test-time rotations stored in its meta (validated with them)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=str(WEIGHTS_DIR))
     args = ap.parse_args(argv)
@@ -46,12 +50,15 @@ def main(argv=None):
     data = default_data_config(args.model)
     if args.dense_fraction is not None:
         data = dataclasses.replace(data, kind_probs=(1.0 - args.dense_fraction, args.dense_fraction))
+    if args.family_probs is not None:
+        data = dataclasses.replace(data, family_probs=tuple(args.family_probs))
     log = lambda s: print(s, flush=True)  # noqa: E731
     log(f"command: {' '.join(sys.argv)}")
     arch = {k: v for k, v in (("width", args.width), ("hidden", args.hidden), ("head_hidden", args.head_hidden)) if v is not None}
     if arch and args.model != "sparsenet":
         ap.error("--width/--hidden/--head-hidden apply to sparsenet only")
-    net, _ = train_network(args.model, config, data, arch=arch or None, log=log, val_num=args.val_num)
+    init = load_pretrained(args.model, args.init) if args.init else None
+    net, _ = train_network(args.model, config, data, arch=arch or None, log=log, val_num=args.val_num, init=init, rotations=args.rotations)
     net.meta["command"] = "python train/train_normals.py " + " ".join(sys.argv[1:])
     if args.model == "cnnps":
         net.meta["storage_dtype"] = "float16"  # 2.6 M weights in its Dense 128: ship 5 MB, not 10

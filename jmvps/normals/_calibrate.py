@@ -84,7 +84,12 @@ def calibrate_intensities(images, lights: NearLights, mask, *, iterations: int =
                          f"{jnp.shape(lights.positions)} and {jnp.shape(lights.intensities)}")
     if iterations < 1 or not 0 <= dark < 1 or not 0 <= cos_min < 1 or not outlier > 0:
         raise ValueError(f"bad settings: iterations={iterations}, dark={dark}, cos_min={cos_min}, outlier={outlier}")
-    e = _calibrate(images, lights, mask, iterations, float(dark), float(cos_min), float(outlier))
+    # float32 array leaves: the jit cache key depends only on (L, H, W), not on whether a field
+    # came as a Python float or an array, nor on the mask (one compilation per image size)
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    canon = NearLights(f32(lights.positions), f32(lights.intensities), f32(lights.mu), f32(lights.depth), f32(lights.K),
+                       f32(lights.reference_distance))
+    e = _calibrate(images, canon, mask, iterations, float(dark), float(cos_min), float(outlier))
     return IntensityCalibration(lights._replace(intensities=e[0]), *e)
 
 

@@ -28,7 +28,7 @@ evaluation renders; the ``val`` split uses exactly those presets.
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import numpy as np
 
@@ -55,6 +55,9 @@ class TrainDataConfig:
         ambient: range of the ambient level relative to the diffuse level.
         samples_per_material: samples sharing one random material (vectorised shading).
         holdout_radius: train materials closer than this to a preset are rejected.
+        family_probs: probabilities of the diffuse / glossy / metallic families among the
+            ``train`` materials (each drawn by rejection from ``jmvps.sim.random_material``);
+            None = that function's own mix (0.4 / 0.4 / 0.2).
         use_sim: use ``jmvps.sim`` materials and BRDF (False: Lambertian, for tests).
     """
 
@@ -78,6 +81,7 @@ class TrainDataConfig:
     samples_per_material: int = 64
     holdout_radius: float = 0.1
     use_sim: bool = True
+    family_probs: Optional[tuple[float, float, float]] = None
 
 
 class ObservationBatch(NamedTuple):
@@ -199,8 +203,16 @@ def _draw_material(rng, split: str, config: TrainDataConfig):
     presets = list(MATERIAL_PRESETS.values())
     if split == "val":
         return presets[int(rng.integers(len(presets)))]
+    target = None
+    if config.family_probs is not None:
+        p = np.asarray(config.family_probs, np.float64)
+        if p.shape != (3,) or np.any(p < 0) or not p.sum() > 0:
+            raise ValueError(f"family_probs must be 3 non-negative weights (diffuse, glossy, metallic), got {config.family_probs}")
+        target = int(rng.choice(3, p=p / p.sum()))
     while True:
         m = random_material(rng)
+        if target is not None and _family(m) != target:
+            continue
         far = all(
             np.linalg.norm([m.specular - p.specular, m.roughness - p.roughness, m.metalness - p.metalness]) > config.holdout_radius
             for p in presets

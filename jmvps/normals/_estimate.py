@@ -5,8 +5,12 @@ Pipeline per view (paper Sec. 3.2 (i); DESIGN.md "MC dropout"):
 1. per-pixel light directions and gains from the light model (:func:`pixel_lights`), and the
    per-pixel view frame (:func:`view_rotations`, camera rays from ``K`` when known);
 2. observations ``m_k = I_k / e_k(x)`` of the mask's pixels, non-finite ones flagged invalid;
-3. the estimator on padded chunks of ``chunk_size`` pixels (one ``jax.lax.map`` inside one
-   ``jax.jit``, so memory stays bounded and a view compiles once per chunk count):
+3. the estimator on chunks of ``chunk_size`` pixels: steps 1-4 are one ``jax.jit`` program
+   whose shapes depend only on the image size and the light count, not on the mask (the mask's
+   pixels are packed into ``ceil(H W / chunk_size)`` fixed-size chunk slots by a fixed-size
+   ``jnp.nonzero``; a ``fori_loop`` with a traced trip count runs only the occupied chunks), so
+   memory stays bounded and a new mask each view does not recompile: one compilation per
+   (image size, light count, light-model type, method, ``num_samples`` and the other options):
 
    * ``"least_squares"`` -- robust Woodham (``_least_squares``);
    * ``"cnnps"`` -- CNN-PS on observation maps, ``num_samples`` MC-dropout passes times
@@ -38,7 +42,7 @@ import numpy as np
 from ..geometry import safe_normalize
 from ._dropout import DropoutContext, mc_summary, seed_from_key
 from ._least_squares import LeastSquaresConfig, least_squares_pixels
-from ._lights import Lights, NearLights, check_lights, pixel_lights, view_rotations
+from ._lights import DistantLights, Lights, NearLights, check_lights, pixel_lights, view_rotations
 from ._obsmap import observation_maps, rotate_about_view_axis
 from ._sparse import sparse_features
 from ._weights import Pretrained, _module, load_pretrained
@@ -71,17 +75,25 @@ def _keeps_least_squares(obs, valid, c_ls, ls_gate, ls_config):
     return (c_ls >= ls_gate) & (jnp.sum(lit, axis=-1) > ls_config.min_lights)
 
 
-def _sparse_pixels(net: Pretrained, obs, dirs, valid, pixel_ids, seed, *, num_samples, rate, shared, ls_config):
+def _sparse_pixels(net: Pretrained, obs, dirs, valid, pixel_ids, seed, *, num_samples, rate, shared, rotations, ls_config):
     n0, albedo, c_ls = least_squares_pixels(obs, dirs, valid, ls_config)
-    feats = sparse_features(obs, dirs, valid, n0, albedo)
-    z = net.module.apply(net.params, feats, valid, n0, method=type(net.module).trunk)
     pid = None if shared else pixel_ids
+    M = type(net.module)
+    parts = []
+    for r in range(min(rotations, num_samples)):
+        # rotation r about the view axis for the MC samples s = r, r + K, ...: one trunk per
+        # rotation, the samples' heads on it, the normals rotated back (least squares commutes
+        # with the rotation, so n0 is rotated rather than refitted)
+        theta = 2.0 * np.pi * r / rotations
+        d_r, n0_r = (dirs, n0) if r == 0 else (rotate_about_view_axis(dirs, theta), rotate_about_view_axis(n0, theta))
+        z = net.module.apply(net.params, sparse_features(obs, d_r, valid, n0_r, albedo), valid, n0_r, method=M.trunk)
 
-    def one(s):
-        drop = DropoutContext(seed, s, pid, rate)
-        return net.module.apply(net.params, z, n0, drop, method=type(net.module).head)
+        def one(s, z=z, n0_r=n0_r):
+            return net.module.apply(net.params, z, n0_r, DropoutContext(seed, s, pid, rate), method=M.head)
 
-    samples = jax.vmap(one)(jnp.arange(num_samples, dtype=jnp.int32))
+        n = jax.vmap(one)(jnp.arange(r, num_samples, rotations, dtype=jnp.int32))
+        parts.append(n if r == 0 else rotate_about_view_axis(n, -theta))
+    samples = jnp.concatenate(parts, 0)
     return samples, c_ls > 0, n0, c_ls
 
 
@@ -113,7 +125,7 @@ def estimate_normals_pixels(
     num_samples: int = 10,
     dropout_rate: Optional[float] = None,
     shared_masks: bool = True,
-    rotations: int = 1,
+    rotations: Optional[int] = None,
     sigma0: Optional[float] = None,
     ls_config: LeastSquaresConfig = LeastSquaresConfig(),
     ls_gate: Optional[float] = DEFAULT_LS_GATE,
@@ -139,9 +151,11 @@ def estimate_normals_pixels(
         raise ValueError(f"method {method!r} needs a network (net=load_pretrained(...))")
     rate = float(net.meta["dropout_rate"] if dropout_rate is None else dropout_rate)
     sigma0 = float(net.meta["sigma0"] if sigma0 is None else sigma0)
+    if rotations is None:
+        rotations = int(net.meta.get("rotations", 1)) if method == "sparse" else 1
     kw = dict(num_samples=num_samples, rate=rate, shared=shared_masks, ls_config=ls_config)
     if method == "sparse":
-        samples, ok, n_ls, c_ls = _sparse_pixels(net, obs, dirs, valid, pixel_ids, seed, **kw)
+        samples, ok, n_ls, c_ls = _sparse_pixels(net, obs, dirs, valid, pixel_ids, seed, rotations=rotations, **kw)
     else:
         samples, ok, n_ls, c_ls = _cnnps_pixels(net, obs, dirs, valid, pixel_ids, seed, rotations=rotations, **kw)
     n, conf, spread = mc_summary(samples, sigma0)
@@ -158,22 +172,127 @@ def estimate_normals_pixels(
     return n, conf, jnp.where(ok, spread, 0.0)
 
 
+def _net_static(method, net):
+    """Hashable (name, arch, scalar meta) of ``net`` for the jit cache key; None for least squares."""
+    if method == "least_squares":
+        return None
+    meta = tuple(sorted((k, v) for k, v in net.meta.items() if isinstance(v, (int, float, str))))
+    arch = tuple(sorted(dict(net.meta.get("arch") or {}).items()))
+    return (net.name, arch, meta)
+
+
+def _over_chunks(fn, count, capacity, chunk, out_spec):
+    """Runs ``fn(start) -> tuple of (chunk, ...) arrays`` on the chunks ``[start, start + chunk)``
+    that hold the first ``count`` of ``capacity`` slots (a ``fori_loop`` with a traced trip count:
+    the program has static shapes, yet only ``ceil(count / chunk)`` chunks are computed); returns
+    the ``(capacity, ...)`` outputs, zero in the chunks not run. ``out_spec``: ``(trailing shape,
+    dtype)`` per output."""
+    outs = tuple(jnp.zeros((capacity,) + tuple(shape), dtype) for shape, dtype in out_spec)
+
+    def body(i, outs):
+        start = i * chunk
+        res = fn(start)
+        return tuple(jax.lax.dynamic_update_slice_in_dim(o, r.astype(o.dtype), start, 0) for o, r in zip(outs, res))
+
+    return jax.lax.fori_loop(0, (count + chunk - 1) // chunk, body, outs)
+
+
 @functools.partial(jax.jit, static_argnames=("chunk_size", "options"))
-def _run_chunks(net_params, obs, dirs, valid, pixel_ids, seed, *, chunk_size, options):
+def _estimate_view(net_params, images, mask, lights, K, seed, *, chunk_size, options):
+    """The whole of :func:`estimate_normals` after the host-side checks, as one program.
+
+    Shapes depend only on ``(L, H, W)`` (and the light model's type), never on the mask: the mask's
+    pixels are packed into ``ceil(H W / chunk_size)`` fixed chunks by a fixed-size
+    ``jnp.nonzero`` and only the occupied chunks run (:func:`_over_chunks`), so a new mask each view
+    does not recompile. The gated sparse estimator packs the pixels least squares does not keep a
+    second time and runs the network on those chunks only.
+    """
     opts = dict(options)
     net_static = opts.pop("net_static")
+    ls_gate = opts.pop("ls_gate")
+    method = opts["method"]
     net = None
     if net_static is not None:
         name, arch, meta = net_static
         net = Pretrained(name, _module(name, dict(arch)), net_params, dict(meta))
-    C = obs.shape[0] // chunk_size
-    shape = lambda a: a.reshape((C, chunk_size) + a.shape[1:])  # noqa: E731
+    L, H, W = images.shape
+    N = H * W
+    chunk = int(min(chunk_size, N))
+    cap = -(-N // chunk) * chunk
+    flat = mask.reshape(-1)
+    count = jnp.sum(flat, dtype=jnp.int32)
+    idx = jnp.nonzero(flat, size=cap, fill_value=N)[0].astype(jnp.int32)  # mask pixels first, then N
+    d_cam, gains = pixel_lights(lights, (H, W))
+    d_cam, gains = jnp.reshape(d_cam, (N, L, 3)), jnp.reshape(gains, (N, L))
+    R = jnp.reshape(view_rotations((H, W), K), (N, 3, 3))
+    raw = images.reshape(L, N).T
 
-    def body(args):
-        return estimate_normals_pixels(*args, seed, net=net, **opts)
+    def gather(ids):
+        # as prepare_pixels, for a chunk of global pixel ids (N = padding slot)
+        inside = ids < N
+        safe = jnp.minimum(ids, N - 1)
+        r, g = raw[safe], gains[safe]
+        valid = inside[:, None] & jnp.isfinite(r) & jnp.isfinite(g) & (g > 0)
+        obs = jnp.where(valid, r / jnp.where(valid, g, 1.0), 0.0)
+        Rc = R[safe]
+        dirs = jnp.einsum("pij,pkj->pki", Rc, d_cam[safe])
+        return obs, dirs, valid, Rc, jnp.where(inside, ids, 0)
 
-    n, c, s = jax.lax.map(body, (shape(obs), shape(dirs), shape(valid), shape(pixel_ids)))
-    return n.reshape(-1, 3), c.reshape(-1), s.reshape(-1)
+    def to_camera(Rc, n):
+        return jnp.einsum("pji,pj->pi", Rc, n)  # R^T n
+
+    spec = (((3,), jnp.float32), ((), jnp.float32), ((), jnp.float32))
+    gated = method == "sparse" and ls_gate is not None
+    if not gated:
+        def run(start):
+            obs, dirs, valid, Rc, pid = gather(jax.lax.dynamic_slice_in_dim(idx, start, chunk))
+            n, c, s = estimate_normals_pixels(obs, dirs, valid, pid, seed, net=net, ls_gate=None, **opts)
+            return to_camera(Rc, n), c, s
+
+        n, c, s = _over_chunks(run, count, cap, chunk, spec)
+    else:
+        ls_opts = dict(opts, method="least_squares")
+        ls_config = opts["ls_config"]
+
+        def run_ls(start):
+            obs, dirs, valid, Rc, pid = gather(jax.lax.dynamic_slice_in_dim(idx, start, chunk))
+            n, c, s = estimate_normals_pixels(obs, dirs, valid, pid, seed, net=None, ls_gate=None, **ls_opts)
+            keep = _keeps_least_squares(obs, valid, c, ls_gate, ls_config)
+            return to_camera(Rc, n), c, s, keep
+
+        n, c, s, keep = _over_chunks(run_ls, count, cap, chunk, spec + (((), jnp.bool_),))
+        # the network only where least squares is not kept: those slots packed again
+        need = (jnp.arange(cap) < count) & ~keep
+        n_need = jnp.sum(need, dtype=jnp.int32)
+        pos = jnp.nonzero(need, size=cap, fill_value=cap)[0].astype(jnp.int32)
+        idx_ext = jnp.concatenate([idx, jnp.full((1,), N, jnp.int32)])
+        c_ext = jnp.concatenate([c, jnp.zeros((1,), c.dtype)])
+
+        def run_net(start):
+            p = jax.lax.dynamic_slice_in_dim(pos, start, chunk)
+            obs, dirs, valid, Rc, pid = gather(idx_ext[p])
+            n_n, c_n, s_n = estimate_normals_pixels(obs, dirs, valid, pid, seed, net=net, ls_gate=None, **opts)
+            return to_camera(Rc, n_n), c_n * c_ext[p], s_n
+
+        n2, c2, s2 = _over_chunks(run_net, n_need, cap, chunk, spec)
+        n = n.at[pos].set(n2, mode="drop")  # padding (pos = cap) is dropped
+        c = c.at[pos].set(c2, mode="drop")
+        s = s.at[pos].set(s2, mode="drop")
+    c = jnp.clip(jnp.nan_to_num(c, nan=0.0), 0.0, 1.0)
+    normals = jnp.zeros((N, 3), jnp.float32).at[idx].set(n, mode="drop")  # padding (idx = N) is dropped
+    conf = jnp.zeros((N,), jnp.float32).at[idx].set(c, mode="drop")
+    spread = jnp.zeros((N,), jnp.float32).at[idx].set(s, mode="drop")
+    return normals.reshape(H, W, 3), conf.reshape(H, W), spread.reshape(H, W)
+
+
+def _canonical_lights(lights: Lights) -> Lights:
+    """The light model with float32 array leaves, so that the jit cache key does not depend on
+    whether a field came as a Python float, a numpy or a JAX array."""
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    if isinstance(lights, DistantLights):
+        return DistantLights(f32(lights.directions), f32(lights.intensities))
+    return NearLights(f32(lights.positions), f32(lights.intensities), f32(lights.mu), f32(lights.depth), f32(lights.K),
+                      f32(lights.reference_distance))
 
 
 def prepare_pixels(images, lights: Lights, mask, K=None):
@@ -212,32 +331,6 @@ def prepare_pixels(images, lights: Lights, mask, K=None):
     return idx, obs, dirs, valid, R
 
 
-def _run_pixels(method, obs, dirs, valid, idx, seed, *, net, chunk_size, **kw):
-    """Pads the pixels to whole chunks and runs :func:`_run_chunks`; returns unpadded outputs."""
-    P = int(idx.size)
-    # fixed shapes per bucket (powers of two below chunk_size) so views do not recompile
-    chunk = chunk_size if P > chunk_size else min(chunk_size, max(64, 1 << (P - 1).bit_length()))
-    pad = (-P) % chunk
-    padf = lambda a, v=0: jnp.pad(jnp.asarray(a), [(0, pad)] + [(0, 0)] * (jnp.ndim(a) - 1), constant_values=v)  # noqa: E731
-    net_static = None
-    if method != "least_squares":
-        meta = tuple(sorted((k, v) for k, v in net.meta.items() if isinstance(v, (int, float, str))))
-        arch = tuple(sorted(dict(net.meta.get("arch") or {}).items()))
-        net_static = (net.name, arch, meta)
-    options = tuple(sorted(dict(kw, method=method, net_static=net_static, ls_gate=None).items()))
-    n, c, s = _run_chunks(
-        None if net_static is None else net.params,
-        padf(obs),
-        padf(dirs),
-        padf(valid, False),
-        padf(np.asarray(idx, np.int32)),
-        seed,
-        chunk_size=int(chunk),
-        options=options,
-    )
-    return n[:P], c[:P], s[:P]
-
-
 def estimate_normals(
     images,
     lights: Lights,
@@ -249,9 +342,9 @@ def estimate_normals(
     num_samples: int = 10,
     dropout_rate: Optional[float] = None,
     shared_masks: bool = True,
-    rotations: int = 1,
+    rotations: Optional[int] = None,
     sigma0: Optional[float] = None,
-    chunk_size: int = 8192,
+    chunk_size: int = 2048,
     net: Optional[Pretrained] = None,
     ls_config: LeastSquaresConfig = LeastSquaresConfig(),
     ls_gate: Optional[float] = DEFAULT_LS_GATE,
@@ -272,10 +365,19 @@ def estimate_normals(
         dropout_rate: override of the network's training dropout rate (0 = deterministic).
         shared_masks: one dropout mask per sample shared by all pixels (default, cheapest) or
             per-pixel hash masks; both are honest MC dropout (see ``_dropout``).
-        rotations: CNN-PS test-time rotations ``K`` about the view axis (1 = none).
+        rotations: test-time rotations ``K`` about the view axis (1 = none). CNN-PS (Ikehata
+            2018): every one of the ``num_samples`` MC samples at each of the ``K`` rotations
+            (``num_samples * K`` passes). Sparse net: the ``num_samples`` MC samples are spread
+            over the ``K`` rotations (sample ``s`` sees rotation ``s mod K``), so the cost grows
+            by ``K - 1`` trunk evaluations only, and the spread includes the disagreement between
+            the rotations. None (default) = 1 for CNN-PS, the network's ``meta["rotations"]``
+            (default 1; the shipped sparsenet: see its model card) for the sparse net.
         sigma0: override of the confidence scale (radians) of ``exp(-spread / sigma0)``.
         chunk_size: pixels per chunk (memory bound: CNN-PS holds ``chunk_size * 32 * 32 * 80``
-            floats per pass).
+            floats per pass); only the chunks holding mask pixels are computed, so the cost is
+            that of ``ceil(P / chunk_size)`` chunks for ``P`` mask pixels (and, for the gated
+            sparse estimator, of ``ceil(P_net / chunk_size)`` network chunks). The results do
+            not depend on it (to float32 rounding).
         net: a :class:`Pretrained` network (default: the shipped weights for ``method``).
         ls_config: robust least-squares settings (also the validity test of the networks).
         ls_gate: ``"sparse"`` only: pixels whose least-squares confidence is at least this (and
@@ -296,44 +398,41 @@ def estimate_normals(
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    if num_samples < 1 or rotations < 1 or chunk_size < 1:
+    if num_samples < 1 or (rotations is not None and rotations < 1) or chunk_size < 1:
         raise ValueError(f"num_samples, rotations and chunk_size must be >= 1, got {num_samples}, {rotations}, {chunk_size}")
-    images = np.asarray(images, dtype=np.float32)
-    idx, obs, dirs, valid, R = prepare_pixels(images, lights, mask, K)
+    images = jnp.asarray(images, dtype=jnp.float32)
+    if images.ndim != 3:
+        raise ValueError(f"images must have shape (L, H, W), got {images.shape}")
     L, H, W = images.shape
-    normals = np.zeros((H * W, 3), np.float32)
-    conf = np.zeros((H * W,), np.float32)
-    spread = np.zeros((H * W,), np.float32)
-    P = idx.size
-    if P > 0:
-        if method != "least_squares" and net is None:
-            net = _cached_pretrained(_NET_NAME[method])
-        opts = dict(
-            net=net,
-            num_samples=int(num_samples),
-            dropout_rate=None if dropout_rate is None else float(dropout_rate),
-            shared_masks=bool(shared_masks),
-            rotations=int(rotations),
-            sigma0=None if sigma0 is None else float(sigma0),
-            ls_config=ls_config,
-            chunk_size=int(chunk_size),
-        )
-        seed = seed_from_key(key)
-        if method == "sparse" and ls_gate is not None:
-            # Two passes with the same result as the one-pass gate in estimate_normals_pixels,
-            # but the network runs only on the pixels least squares does not keep.
-            n_v, c, s = _run_pixels("least_squares", obs, dirs, valid, idx, seed, **opts)
-            n_v, c, s = np.array(n_v), np.array(c), np.array(s)
-            c_ls = c.copy()
-            need = np.flatnonzero(~np.asarray(_keeps_least_squares(obs, valid, jnp.asarray(c_ls), ls_gate, ls_config)))
-            if need.size:
-                n_n, c_n, s_n = _run_pixels("sparse", obs[need], dirs[need], valid[need], idx[need], seed, **opts)
-                n_v[need], c[need], s[need] = np.asarray(n_n), np.asarray(c_n) * c_ls[need], np.asarray(s_n)
-        else:
-            n_v, c, s = _run_pixels(method, obs, dirs, valid, idx, seed, **opts)
-        n_cam = jnp.einsum("pji,pj->pi", R, jnp.asarray(n_v))  # R^T n
-        normals[idx] = np.asarray(n_cam)
-        conf[idx] = np.clip(np.nan_to_num(np.asarray(c), nan=0.0), 0.0, 1.0)
-        spread[idx] = np.asarray(s)
-    out = (normals.reshape(H, W, 3), conf.reshape(H, W))
-    return out + (spread.reshape(H, W),) if return_spread else out
+    mask = np.asarray(mask)
+    if mask.shape != (H, W):
+        raise ValueError(f"mask must have shape ({H}, {W}) like the images, got {mask.shape}")
+    check_lights(lights, L, (H, W))
+    if K is None and isinstance(lights, NearLights):
+        K = lights.K
+    if method != "least_squares" and net is None:
+        net = _cached_pretrained(_NET_NAME[method])
+    net_static = _net_static(method, net)
+    opts = dict(
+        method=method,
+        num_samples=int(num_samples),
+        dropout_rate=None if dropout_rate is None else float(dropout_rate),
+        shared_masks=bool(shared_masks),
+        rotations=None if rotations is None else int(rotations),
+        sigma0=None if sigma0 is None else float(sigma0),
+        ls_config=ls_config,
+        ls_gate=None if ls_gate is None else float(ls_gate),
+        net_static=net_static,
+    )
+    normals, conf, spread = _estimate_view(
+        None if net_static is None else net.params,
+        images,
+        jnp.asarray(mask, bool),
+        _canonical_lights(lights),
+        None if K is None else jnp.asarray(K, jnp.float32),
+        seed_from_key(key),
+        chunk_size=int(chunk_size),
+        options=tuple(sorted(opts.items())),
+    )
+    normals, conf, spread = np.asarray(normals), np.asarray(conf), np.asarray(spread)
+    return (normals, conf, spread) if return_spread else (normals, conf)

@@ -80,8 +80,16 @@ def train_network(
     log: Callable[[str], None] = print,
     ls_config: LeastSquaresConfig = LeastSquaresConfig(),
     val_num: Optional[int] = None,
+    init: Optional[Pretrained] = None,
+    rotations: int = 1,
 ):
     """Trains ``"cnnps"`` or ``"sparsenet"`` and calibrates its confidence scale.
+
+    Args:
+        init: start from this network's parameters (fine-tuning; its ``arch`` must be ``arch``)
+            instead of a fresh initialisation; ``meta["init"]`` then records its steps and wall time.
+        rotations: sparsenet only: test-time rotations stored as ``meta["rotations"]`` (the
+            default of ``estimate_normals``); validation and ``sigma0`` use them.
 
     Returns:
         ``(pretrained, history)``: a :class:`Pretrained` with ``meta`` filled (arch, dropout
@@ -92,6 +100,10 @@ def train_network(
     key = jax.random.PRNGKey(config.seed)
     key, k_init = jax.random.split(key)
     module, params = init_model(name, k_init, arch)
+    if init is not None:
+        if init.name != name or dict(init.meta.get("arch") or {}) != dict(arch or {}):
+            raise ValueError(f"init network {init.name} {init.meta.get('arch')} does not match {name} {arch}")
+        params = jax.tree_util.tree_map(jnp.asarray, init.params)
     schedule = optax.cosine_decay_schedule(config.learning_rate, config.steps, alpha=0.05)
     opt = optax.adam(schedule)
     opt_state = opt.init(params)
@@ -147,6 +159,12 @@ def train_network(
         "seed": config.seed,
         "data": dataclasses.asdict(data),
     }
+    if rotations != 1:
+        if name != "sparsenet":
+            raise ValueError(f"rotations apply to sparsenet only, got {name!r}")
+        meta["rotations"] = int(rotations)
+    if init is not None:
+        meta["init"] = {k: init.meta.get(k) for k in ("steps", "train_seconds", "learning_rate", "data", "init") if k in init.meta}
     net = Pretrained(name, module, params, meta)
     if val_num is None:
         val_num = 2000 if name == "cnnps" else 20000

@@ -170,3 +170,30 @@ def test_two_pass_gate_matches_one_pass_gate():
     assert 0 < gated.sum() < gated.size  # both branches are exercised
     np.testing.assert_allclose(n2.reshape(-1, 3)[idx], n1, atol=1e-5)
     np.testing.assert_allclose(c2.reshape(-1)[idx], np.asarray(c1), atol=1e-5)
+
+
+def test_sparse_rotation_averaging_is_equivariant():
+    """With K test-time rotations (dropout off, K samples), turning the input lights by 2 pi / K
+    about the view axis turns the averaged normal by the same angle (the K passes permute);
+    a single pass (K = 1) is not equivariant, so the check is not vacuous."""
+    from jmvps.normals import angle_between, rotate_about_view_axis
+
+    net = _random_sparse_net()
+    obs, dirs, valid, _ = _batch(n=128, seed=4)
+    seed = jnp.asarray([1, 2], jnp.uint32)
+    pid = jnp.arange(obs.shape[0], dtype=jnp.int32)
+    run = jax.jit(
+        lambda d, K: estimate_normals_pixels(obs, d, valid, pid, seed, method="sparse", net=net, num_samples=K, rotations=K, dropout_rate=0.0, ls_gate=None),
+        static_argnums=1,
+    )
+    ok = np.asarray(run(dirs, 1)[1]) > 0
+    for K in (1, 2, 3):
+        theta = 2 * np.pi / K
+        n1 = np.asarray(rotate_about_view_axis(run(dirs, K)[0], theta))
+        n2 = np.asarray(run(rotate_about_view_axis(dirs, theta), K)[0])
+        dev = np.degrees(np.asarray(angle_between(jnp.asarray(n1), jnp.asarray(n2))))[ok]
+        if K == 1:  # a full turn: trivially equivariant; a quarter turn shows the net itself is not
+            n3 = np.asarray(rotate_about_view_axis(run(dirs, 1)[0], np.pi / 2))
+            n4 = np.asarray(run(rotate_about_view_axis(dirs, np.pi / 2), 1)[0])
+            assert np.max(np.degrees(np.asarray(angle_between(jnp.asarray(n3), jnp.asarray(n4))))[ok]) > 0.5
+        assert np.max(dev) < 1e-2, f"K={K}: {np.max(dev)} deg"
