@@ -141,51 +141,38 @@ def run_table1(args):
     _save("table1", rows, args)
 
 
-def run_table4(args):
+def _ablation(exp, args, settings, *, all_objects=False):
+    """Reconstructs each object (the first one only unless ``--objects`` or ``all_objects``) once
+    per ``(tag, sim_kw, config_kw)`` in ``settings``, with the ablations' drift correction."""
+    names = _objects(args) if (all_objects or args.objects) else _objects(args)[:1]
     rows = []
-    for name in _objects(args):
-        for lights in ("lcnet", "ground_truth"):
-            row, _ = _reconstruct(name, args, f"lights={lights}", config_kw=dict(lights=lights, drift=args.drift))
+    for name in names:
+        for tag, sim_kw, config_kw in settings:
+            row, _ = _reconstruct(name, args, tag, sim_kw=sim_kw, config_kw=dict(dict(drift=args.drift), **config_kw))
             rows.append(row)
-    _save("table4", rows, args)
+    _save(exp, rows, args)
+
+
+def run_table4(args):
+    _ablation("table4", args, [(f"lights={x}", {}, dict(lights=x)) for x in ("lcnet", "ground_truth")], all_objects=True)
 
 
 def run_table5(args):
-    rows = []
-    for name in _objects(args)[:1] if not args.objects else _objects(args):
-        for k in range(4):
-            row, _ = _reconstruct(name, args, f"external={k}", sim_kw=dict(external_lights=k), config_kw=dict(drift=args.drift))
-            rows.append(row)
-    _save("table5", rows, args)
+    _ablation("table5", args, [(f"external={k}", dict(external_lights=k), {}) for k in range(4)])
 
 
 def run_table6(args):
     from jmvps import sim
 
-    rows = []
-    for name in _objects(args)[:1] if not args.objects else _objects(args):
-        for n in range(3, 9):
-            row, _ = _reconstruct(name, args, f"leds={n}", sim_kw=dict(led_ids=sim.select_leds(n)), config_kw=dict(drift=args.drift))
-            rows.append(row)
-    _save("table6", rows, args)
+    _ablation("table6", args, [(f"leds={n}", dict(led_ids=sim.select_leds(n)), {}) for n in range(3, 9)])
 
 
 def run_fig6a(args):
-    rows = []
-    for name in _objects(args)[:1] if not args.objects else _objects(args):
-        for mode in ("eq3", "prior_only"):
-            row, _ = _reconstruct(name, args, f"fuse={mode}", config_kw=dict(refine_mode=mode, drift=args.drift))
-            rows.append(row)
-    _save("fig6a", rows, args)
+    _ablation("fig6a", args, [(f"fuse={m}", {}, dict(refine_mode=m)) for m in ("eq3", "prior_only")])
 
 
 def run_fig6b(args):
-    rows = []
-    for name in _objects(args)[:1] if not args.objects else _objects(args):
-        for traj in ("smooth", "square", "zigzag"):
-            row, _ = _reconstruct(name, args, f"trajectory={traj}", sim_kw=dict(trajectory=traj), config_kw=dict(drift=args.drift))
-            rows.append(row)
-    _save("fig6b", rows, args)
+    _ablation("fig6b", args, [(f"trajectory={t}", dict(trajectory=t), {}) for t in ("smooth", "square", "zigzag")])
 
 
 # ---------------------------------------------------------------------------------- RESULTS.md
@@ -240,6 +227,10 @@ def write_results(args=None):
                           [[r["object"], r[key], _f(r["fscore"]), _f(r["chamfer_mm"]), f"{r['fused']}/{r['views']}",
                             _f(r["light_error_deg"], 2), _f(r["ard"], 4)] for r in d["rows"]])
             lines += _section(title, d, body)
+    missing = [n for n in EXPERIMENTS if load(n) is None]
+    if missing:
+        lines += ["## Not run yet", "", "Pipeline experiments without results: " + ", ".join(f"`{n}`" for n in missing)
+                  + " (`python evaluate/eval_tables.py all` runs them).", ""]
     comp = [("lights.json", "Light estimation (issue 3)", "python evaluate/eval_lights.py"),
             ("normals.json", "Normals per material family (issue 4)", "python evaluate/eval_normals.py"),
             ("normals_led_ablation.json", "Normals, LED-count ablation (Table 6, normals only)", "python evaluate/eval_normals.py"),
