@@ -54,7 +54,8 @@ def evaluate_mesh(mesh, gt_mesh, *, gt_views=None, K=None, tau_mm=0.5, num_sampl
     return {k: float(v) for k, v in dataclasses.asdict(res).items()}
 
 
-def write_outputs(out: Path, session, mesh, gt, gt_by_name, skipped, *, wall_time, mesh_time, write_views=True) -> dict:
+def write_outputs(out: Path, session, mesh, gt, gt_by_name, skipped, *, wall_time, mesh_time, write_views=True,
+                  metric_samples: int = 200_000) -> dict:
     from .. import metrics
 
     out = Path(out)
@@ -121,13 +122,13 @@ def write_outputs(out: Path, session, mesh, gt, gt_by_name, skipped, *, wall_tim
             # simulator's object frame; evaluate in the frame aligned to the ground-truth trajectory
             mesh_al = mesh.copy()
             mesh_al.apply_transform(pe.T_gt_est)
-            report["mesh_metrics"] = evaluate_mesh(mesh_al, gt.mesh, gt_views=gt_views, K=session.K)
+            report["mesh_metrics"] = evaluate_mesh(mesh_al, gt.mesh, gt_views=gt_views, K=session.K, num_samples=metric_samples)
             # the same after a similarity alignment of the trajectory: separates the global scale
             # (set once, by the first view's stand-off) from the shape and pose errors
             pe_s = metrics.pose_errors(T_est, T_gt, mode="sim3")
             mesh_s = mesh.copy()
             mesh_s.apply_transform(pe_s.T_gt_est @ np.diag([pe_s.scale, pe_s.scale, pe_s.scale, 1.0]))
-            report["mesh_metrics_sim3"] = dict(evaluate_mesh(mesh_s, gt.mesh, gt_views=gt_views, K=session.K),
+            report["mesh_metrics_sim3"] = dict(evaluate_mesh(mesh_s, gt.mesh, gt_views=gt_views, K=session.K, num_samples=metric_samples),
                                                scale=float(pe_s.scale))
         _plots(out, T_est, T_gt, pe)
     (out / "report.json").write_text(json.dumps(report, indent=1))

@@ -34,7 +34,8 @@ class ReconstructionResult:
 
 def reconstruct(capture, out_dir, *, config: PipelineConfig = PipelineConfig(), models: Optional[Models] = None,
                 ground_truth: Optional[GroundTruth] = None, resume: bool = False, progress: bool = True,
-                max_views: Optional[int] = None, write_views: bool = True, on_view=None) -> ReconstructionResult:
+                max_views: Optional[int] = None, write_views: bool = True, on_view=None,
+                metric_samples: int = 200_000) -> ReconstructionResult:
     """Reconstructs a capture (a folder path or an in-memory :class:`jmvps.io.Capture`).
 
     Args:
@@ -48,6 +49,8 @@ def reconstruct(capture, out_dir, *, config: PipelineConfig = PipelineConfig(), 
         max_views: stop after this many views (the checkpoint can be resumed later).
         write_views: write per-view PNGs of normals, confidence and refined depth.
         on_view: optional callback ``f(ViewResult)`` after each view.
+        metric_samples: points sampled on each mesh for the report's accuracy figures (when
+            ground truth exists).
 
     Returns:
         :class:`ReconstructionResult`.
@@ -119,7 +122,8 @@ def reconstruct(capture, out_dir, *, config: PipelineConfig = PipelineConfig(), 
     from ._report import write_outputs
 
     report = write_outputs(out, session, mesh, gt, gt_by_name, skipped,
-                           wall_time=time.perf_counter() - t_start, mesh_time=t_mesh, write_views=write_views)
+                           wall_time=time.perf_counter() - t_start, mesh_time=t_mesh, write_views=write_views,
+                           metric_samples=metric_samples)
     return ReconstructionResult(mesh, poses, [r.code for r in session.results], [r.name for r in session.results],
                                 skipped, report, session)
 

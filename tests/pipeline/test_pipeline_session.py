@@ -26,7 +26,10 @@ CONFIG = pipeline.PipelineConfig(lights="ground_truth", normals_method="least_sq
 
 
 def _run(capture, gt, out, **kw):
-    return pipeline.reconstruct(capture, out, config=CONFIG, ground_truth=gt, progress=False, write_views=False, **kw)
+    # the report's mesh metrics on 20k points (200k by default): on a 64-px capture the mesh is
+    # coarse and the nearest-neighbour queries of 200k points took ~50 s per run
+    return pipeline.reconstruct(capture, out, config=CONFIG, ground_truth=gt, progress=False, write_views=False,
+                                metric_samples=20_000, **kw)
 
 
 @pytest.fixture(scope="module")
@@ -100,7 +103,7 @@ def test_corrupt_view_is_skipped(tiny_capture, tmp_path):
     bad = folder / "views" / capture.views[2].name / "led_03.png"
     assert bad.is_file()
     bad.write_bytes(b"not a png")
-    res = pipeline.reconstruct(folder, tmp_path / "out", config=CONFIG, progress=False, write_views=False)
+    res = pipeline.reconstruct(folder, tmp_path / "out", config=CONFIG, progress=False, write_views=False, metric_samples=20_000)
     assert [n for n, _ in res.skipped] == [capture.views[2].name]
     assert len(res.session.results) == len(capture.views) - 1
     assert res.mesh is not None
