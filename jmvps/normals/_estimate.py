@@ -61,6 +61,21 @@ def _cached_pretrained(name: str) -> Pretrained:
     return load_pretrained(name)
 
 
+def _check_inputs(images, mask, lights, K):
+    """Validates ``(L, H, W)`` images, the mask and the light model; ``(L, H, W, mask, K)`` with
+    ``K`` taken from near-field lights when not given."""
+    if images.ndim != 3:
+        raise ValueError(f"images must have shape (L, H, W), got {images.shape}")
+    L, H, W = images.shape
+    mask = np.asarray(mask)
+    if mask.shape != (H, W):
+        raise ValueError(f"mask must have shape ({H}, {W}) like the images, got {mask.shape}")
+    check_lights(lights, L, (H, W))
+    if K is None and isinstance(lights, NearLights):
+        K = lights.K
+    return L, H, W, mask, K
+
+
 def _face_viewer(n):
     """Clamps view-frame normals to ``n_z >= _MIN_FACING`` (visible side), renormalised."""
     nz = jnp.maximum(n[..., 2], _MIN_FACING)
@@ -309,15 +324,7 @@ def prepare_pixels(images, lights: Lights, mask, K=None):
         ValueError: wrong shapes, light count != image count.
     """
     images = np.asarray(images, dtype=np.float32)
-    if images.ndim != 3:
-        raise ValueError(f"images must have shape (L, H, W), got {images.shape}")
-    L, H, W = images.shape
-    mask = np.asarray(mask)
-    if mask.shape != (H, W):
-        raise ValueError(f"mask must have shape ({H}, {W}) like the images, got {mask.shape}")
-    check_lights(lights, L, (H, W))
-    if K is None and isinstance(lights, NearLights):
-        K = lights.K
+    L, H, W, mask, K = _check_inputs(images, mask, lights, K)
     idx = np.flatnonzero(mask.astype(bool).reshape(-1))
     d_cam, gains = pixel_lights(lights, (H, W))
     R = view_rotations((H, W), None if K is None else jnp.asarray(K, jnp.float32))
@@ -401,15 +408,7 @@ def estimate_normals(
     if num_samples < 1 or (rotations is not None and rotations < 1) or chunk_size < 1:
         raise ValueError(f"num_samples, rotations and chunk_size must be >= 1, got {num_samples}, {rotations}, {chunk_size}")
     images = jnp.asarray(images, dtype=jnp.float32)
-    if images.ndim != 3:
-        raise ValueError(f"images must have shape (L, H, W), got {images.shape}")
-    L, H, W = images.shape
-    mask = np.asarray(mask)
-    if mask.shape != (H, W):
-        raise ValueError(f"mask must have shape ({H}, {W}) like the images, got {mask.shape}")
-    check_lights(lights, L, (H, W))
-    if K is None and isinstance(lights, NearLights):
-        K = lights.K
+    L, H, W, mask, K = _check_inputs(images, mask, lights, K)
     if method != "least_squares" and net is None:
         net = _cached_pretrained(_NET_NAME[method])
     net_static = _net_static(method, net)
