@@ -41,6 +41,7 @@ import os
 import pathlib
 import shlex
 import shutil
+import subprocess
 import sys
 import time
 
@@ -88,13 +89,28 @@ def _pipeline_config(args, **kw):
     return PipelineConfig(tsdf_resolution=args.resolution, num_samples=args.samples, **kw)
 
 
+#: the last simulated capture, keyed by (object, simulator settings): runs that differ only in the
+#: reconstruction (Table 1's variants, Table 4, Fig. 6a) render it once
+_CAPTURE_CACHE: dict = {}
+
+
+def _capture(name, args, sim_kw):
+    from jmvps import sim
+
+    key = (name, repr(sorted((sim_kw or {}).items())))
+    if key not in _CAPTURE_CACHE:
+        _CAPTURE_CACHE.clear()
+        sim_cfg = _sim_config(args, material=MATERIALS.get(name, "matte"), **(sim_kw or {}))
+        mesh = _mesh(name, args, sim_cfg.object_radius)
+        _CAPTURE_CACHE[key] = (sim_cfg,) + sim.simulate_capture(mesh, sim_cfg, seed=args.seed, progress=False)
+    return _CAPTURE_CACHE[key]
+
+
 def _reconstruct(name, args, tag, *, sim_kw=None, config_kw=None, resume_from=None):
     """One simulated capture of ``name`` reconstructed; returns the report's figures."""
-    from jmvps import pipeline, sim
+    from jmvps import pipeline
 
-    sim_cfg = _sim_config(args, material=MATERIALS.get(name, "matte"), **(sim_kw or {}))
-    mesh = _mesh(name, args, sim_cfg.object_radius)
-    capture, gt = sim.simulate_capture(mesh, sim_cfg, seed=args.seed, progress=False)
+    sim_cfg, capture, gt = _capture(name, args, sim_kw)
     out = pathlib.Path(args.work) / f"{name}-{tag}"
     if resume_from is not None:  # same per-view stages, another end-of-capture stage
         if out.exists():
@@ -125,7 +141,12 @@ def _f(x, nd=3):
 
 def _save(name, rows, args):
     TABLES.mkdir(parents=True, exist_ok=True)
-    settings = dict(views=args.views, size=args.size, resolution=args.resolution, samples=args.samples, seed=args.seed,
+    try:
+        commit = subprocess.run(["git", "-C", str(HERE), "rev-parse", "--short", "HEAD"], capture_output=True,
+                                text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        commit = None
+    settings = dict(commit=commit, views=args.views, size=args.size, resolution=args.resolution, samples=args.samples, seed=args.seed,
                     quick=args.quick, command="python evaluate/eval_tables.py " + " ".join(shlex.quote(a) for a in sys.argv[1:]))
     (TABLES / f"{name}.json").write_text(json.dumps(dict(settings=settings, rows=rows), indent=1))
     print(f"wrote {TABLES / (name + '.json')}")
@@ -138,7 +159,7 @@ def run_table1(args):
         mvr, _ = _reconstruct(name, args, "ours+MVR", config_kw=dict(drift="global"), resume_from=out)
         iba, _ = _reconstruct(name, args, "ours+IBA", config_kw=dict(drift="incremental"))
         rows += [ours, iba, mvr]
-    _save("table1", rows, args)
+        _save("table1", rows, args)  # after every object: a stopped run keeps what it finished
 
 
 def _ablation(exp, args, settings, *, all_objects=False):
@@ -150,7 +171,7 @@ def _ablation(exp, args, settings, *, all_objects=False):
         for tag, sim_kw, config_kw in settings:
             row, _ = _reconstruct(name, args, tag, sim_kw=sim_kw, config_kw=dict(dict(drift=args.drift), **config_kw))
             rows.append(row)
-    _save(exp, rows, args)
+            _save(exp, rows, args)
 
 
 def run_table4(args):
