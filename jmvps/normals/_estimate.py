@@ -61,13 +61,19 @@ def _cached_pretrained(name: str) -> Pretrained:
     return load_pretrained(name)
 
 
+def _is_traced(*trees) -> bool:
+    """Whether any leaf of the arguments is a JAX tracer (inside an outer jit/vmap/grad)."""
+    return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(trees))
+
+
 def _check_inputs(images, mask, lights, K):
     """Validates ``(L, H, W)`` images, the mask and the light model; ``(L, H, W, mask, K)`` with
-    ``K`` taken from near-field lights when not given."""
+    ``K`` taken from near-field lights when not given. Traced inputs: shapes only (the mask stays
+    a JAX array; light values are not checked, see :func:`check_lights`)."""
     if images.ndim != 3:
         raise ValueError(f"images must have shape (L, H, W), got {images.shape}")
     L, H, W = images.shape
-    mask = np.asarray(mask)
+    mask = jnp.asarray(mask) if _is_traced(mask) else np.asarray(mask)
     if mask.shape != (H, W):
         raise ValueError(f"mask must have shape ({H}, {W}) like the images, got {mask.shape}")
     check_lights(lights, L, (H, W))
@@ -212,15 +218,17 @@ def _over_chunks(fn, count, capacity, chunk, out_spec):
     return jax.lax.fori_loop(0, (count + chunk - 1) // chunk, body, outs)
 
 
-@functools.partial(jax.jit, static_argnames=("chunk_size", "options"))
-def _estimate_view(net_params, images, mask, lights, K, seed, *, chunk_size, options):
+@functools.partial(jax.jit, static_argnames=("chunk_size", "max_pixels", "options"))
+def _estimate_view(net_params, images, mask, lights, K, seed, *, chunk_size, max_pixels, options):
     """The whole of :func:`estimate_normals` after the host-side checks, as one program.
 
-    Shapes depend only on ``(L, H, W)`` (and the light model's type), never on the mask: the mask's
-    pixels are packed into ``ceil(H W / chunk_size)`` fixed chunks by a fixed-size
-    ``jnp.nonzero`` and only the occupied chunks run (:func:`_over_chunks`), so a new mask each view
-    does not recompile. The gated sparse estimator packs the pixels least squares does not keep a
-    second time and runs the network on those chunks only.
+    Shapes depend only on ``(L, H, W)``, ``max_pixels`` (and the light model's type), never on the
+    mask: the first ``min(P, max_pixels)`` mask pixels (raster order) are packed into
+    ``ceil(max_pixels / chunk_size)`` fixed chunks by a fixed-size ``jnp.nonzero`` (a cumsum) and
+    only the occupied chunks run (:func:`_over_chunks`, a traced trip count), so a new mask each
+    view does not recompile. The gated sparse estimator packs the pixels least squares does not
+    keep a second time and runs the network on those chunks only. Returns the maps and the number
+    of mask pixels left out (beyond ``max_pixels``).
     """
     opts = dict(options)
     net_static = opts.pop("net_static")
@@ -232,11 +240,14 @@ def _estimate_view(net_params, images, mask, lights, K, seed, *, chunk_size, opt
         net = Pretrained(name, _module(name, dict(arch)), net_params, dict(meta))
     L, H, W = images.shape
     N = H * W
-    chunk = int(min(chunk_size, N))
-    cap = -(-N // chunk) * chunk
+    capacity = N if max_pixels is None else int(min(max_pixels, N))
+    chunk = int(min(chunk_size, capacity))
+    cap = -(-capacity // chunk) * chunk
     flat = mask.reshape(-1)
-    count = jnp.sum(flat, dtype=jnp.int32)
+    total = jnp.sum(flat, dtype=jnp.int32)
+    count = jnp.minimum(total, capacity)
     idx = jnp.nonzero(flat, size=cap, fill_value=N)[0].astype(jnp.int32)  # mask pixels first, then N
+    idx = jnp.where(jnp.arange(cap) < capacity, idx, N)  # slots beyond the capacity: padding
     d_cam, gains = pixel_lights(lights, (H, W))
     d_cam, gains = jnp.reshape(d_cam, (N, L, 3)), jnp.reshape(gains, (N, L))
     R = jnp.reshape(view_rotations((H, W), K), (N, 3, 3))
@@ -297,7 +308,7 @@ def _estimate_view(net_params, images, mask, lights, K, seed, *, chunk_size, opt
     normals = jnp.zeros((N, 3), jnp.float32).at[idx].set(n, mode="drop")  # padding (idx = N) is dropped
     conf = jnp.zeros((N,), jnp.float32).at[idx].set(c, mode="drop")
     spread = jnp.zeros((N,), jnp.float32).at[idx].set(s, mode="drop")
-    return normals.reshape(H, W, 3), conf.reshape(H, W), spread.reshape(H, W)
+    return normals.reshape(H, W, 3), conf.reshape(H, W), spread.reshape(H, W), total - count
 
 
 def _canonical_lights(lights: Lights) -> Lights:
@@ -356,8 +367,15 @@ def estimate_normals(
     ls_config: LeastSquaresConfig = LeastSquaresConfig(),
     ls_gate: Optional[float] = DEFAULT_LS_GATE,
     return_spread: bool = False,
+    max_pixels: Optional[int] = None,
+    return_dropped: bool = False,
 ):
     """Surface normals and per-pixel confidence from one view's photometric-stereo images.
+
+    Traceable: every argument but the options may be traced by an outer ``jax.jit`` / ``vmap``
+    (images, lights, mask, key, K, ``net.params``); then the outputs are JAX arrays, only shapes are
+    checked (light values are not) and the program inlines into the caller's. Eagerly the outputs
+    are NumPy arrays. One program per ``(L, H, W, max_pixels, ...)``, none per mask.
 
     Args:
         images: ``(L, H, W)`` linear radiance, one image per light.
@@ -393,12 +411,20 @@ def estimate_normals(
             confidence ``exp(-spread / sigma0) * Lambda_LS``. None = the network everywhere with
             the pure MC-dropout confidence.
         return_spread: also return the ``(H, W)`` MC mean angular deviation (radians).
+        max_pixels: static capacity, the most mask pixels estimated (None = ``H W``, every mask
+            pixel). Buffers are sized by it; mask pixels beyond it (raster order: the last rows)
+            are *not estimated*: zero normal and confidence 0, like pixels outside the mask, and
+            counted (``return_dropped``). The cost is that of the occupied chunks either way, so
+            it bounds memory, not time.
+        return_dropped: also return the int32 scalar count of mask pixels left out by
+            ``max_pixels`` (0 when they all fit; a JAX scalar when traced, else a Python int).
 
     Returns:
         ``(normals, confidence)``: ``(H, W, 3)`` float32 unit normals in the camera frame facing
         the camera (``n . X_c < 0``), the zero vector outside the mask; ``(H, W)`` float32
         confidence in [0, 1], 0 outside the mask and where the pixel has fewer than three lit,
-        finite observations (never NaN). With ``return_spread`` a third ``(H, W)`` array.
+        finite observations (never NaN). With ``return_spread`` a third ``(H, W)`` array; with
+        ``return_dropped`` the count last.
 
     Raises:
         ValueError: bad shapes, a light count different from the image count, unknown method.
@@ -407,6 +433,8 @@ def estimate_normals(
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if num_samples < 1 or (rotations is not None and rotations < 1) or chunk_size < 1:
         raise ValueError(f"num_samples, rotations and chunk_size must be >= 1, got {num_samples}, {rotations}, {chunk_size}")
+    if max_pixels is not None and not (isinstance(max_pixels, (int, np.integer)) and max_pixels >= 1):
+        raise ValueError(f"max_pixels must be a static int >= 1 or None, got {max_pixels!r}")
     images = jnp.asarray(images, dtype=jnp.float32)
     L, H, W, mask, K = _check_inputs(images, mask, lights, K)
     if method != "least_squares" and net is None:
@@ -423,7 +451,8 @@ def estimate_normals(
         ls_gate=None if ls_gate is None else float(ls_gate),
         net_static=net_static,
     )
-    normals, conf, spread = _estimate_view(
+    traced = _is_traced(images, mask, lights, K, key, None if net_static is None else net.params)
+    normals, conf, spread, dropped = _estimate_view(
         None if net_static is None else net.params,
         images,
         jnp.asarray(mask, bool),
@@ -431,7 +460,10 @@ def estimate_normals(
         None if K is None else jnp.asarray(K, jnp.float32),
         seed_from_key(key),
         chunk_size=int(chunk_size),
+        max_pixels=None if max_pixels is None else int(max_pixels),
         options=tuple(sorted(opts.items())),
     )
-    normals, conf, spread = np.asarray(normals), np.asarray(conf), np.asarray(spread)
-    return (normals, conf, spread) if return_spread else (normals, conf)
+    if not traced:
+        normals, conf, spread, dropped = np.asarray(normals), np.asarray(conf), np.asarray(spread), int(dropped)
+    out = (normals, conf) + ((spread,) if return_spread else ()) + ((dropped,) if return_dropped else ())
+    return out

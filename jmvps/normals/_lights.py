@@ -25,6 +25,7 @@ from __future__ import annotations
 
 from typing import NamedTuple, Optional, Union
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -82,9 +83,15 @@ Lights = Union[DistantLights, NearLights]
 def check_lights(lights: Lights, num_images: int, image_shape: tuple[int, int]) -> None:
     """Validates a light model against the images on the host.
 
+    Under a trace (an outer ``jax.jit``/``vmap`` with the light fields traced) only the shapes are
+    checked: values cannot raise there.
+
     Raises:
         ValueError: naming the field, the expected and the actual shape or value.
     """
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(lights)):
+        _check_light_shapes(lights, num_images, image_shape)
+        return
     if isinstance(lights, DistantLights):
         d = np.asarray(lights.directions)
         if d.shape != (num_images, 3):
@@ -106,6 +113,21 @@ def check_lights(lights: Lights, num_images: int, image_shape: tuple[int, int]) 
         raise ValueError(f"lights.intensities must have shape ({num_images},), got {e.shape}")
     if not np.all(np.isfinite(d)) or not np.all(np.isfinite(e)) or np.any(e <= 0):
         raise ValueError(f"lights must be finite with positive intensities, got intensities {e.tolist()}")
+
+
+def _check_light_shapes(lights: Lights, num_images: int, image_shape: tuple[int, int]) -> None:
+    """The shape part of :func:`check_lights` (trace time)."""
+    if isinstance(lights, DistantLights):
+        fields = {"DistantLights.directions": (lights.directions, (num_images, 3))}
+    elif isinstance(lights, NearLights):
+        fields = {"NearLights.positions": (lights.positions, (num_images, 3)),
+                  "NearLights.depth": (lights.depth, tuple(image_shape)), "NearLights.K": (lights.K, (3, 3))}
+    else:
+        raise ValueError(f"lights must be DistantLights or NearLights, got {type(lights).__name__}")
+    fields["lights.intensities"] = (lights.intensities, (num_images,))
+    for name, (x, want) in fields.items():
+        if tuple(jnp.shape(x)) != want:
+            raise ValueError(f"{name} must have shape {want}, got {tuple(jnp.shape(x))}")
 
 
 def _fill_depth(depth):
