@@ -11,8 +11,8 @@ normal ``b = rho n``,
 
 which is bilinear in ``(e, b)``. It is solved by variable projection (Golub & Pereyra): ``b`` is the
 per-pixel weighted linear least-squares solution for given ``e``, and Gauss-Newton runs on
-``log e`` alone with the exact Jacobian of the projected residual (``jax.jacfwd`` through the
-per-pixel 3x3 solves; ``L`` columns). Alternating least squares is not enough: for a ring of LEDs
+``log e`` alone with the exact Jacobian of the projected residual (in closed form through the
+per-pixel 3x3 solves, ``_residual_and_jacobian``; ``L`` columns). Alternating least squares is not enough: for a ring of LEDs
 a first-harmonic intensity error ``e_k ~ 1 + eps cos(theta_k - phi)`` is nearly a linear
 transform of the light directions (a global tilt of every normal), so alternation crawls along it
 (measured: 30 passes remove 40 % of a 4 % error; Gauss-Newton: 2 iterations to 0.03 %).
@@ -54,7 +54,7 @@ class IntensityCalibration(NamedTuple):
 
 
 def calibrate_intensities(images, lights: NearLights, mask, *, iterations: int = 4, dark: float = 0.05,
-                          cos_min: float = 0.1, outlier: float = 0.25) -> IntensityCalibration:
+                          cos_min: float = 0.1, outlier: float = 0.25, stride: int = 1) -> IntensityCalibration:
     """Calibrates the LED intensities of ``lights`` from one view (see the module docstring).
 
     Args:
@@ -67,6 +67,14 @@ def calibrate_intensities(images, lights: NearLights, mask, *, iterations: int =
         cos_min: observations with ``l_k . n`` below this (attached shadow, grazing) are not used.
         outlier: observations whose relative residual exceeds this are not used (from the
             second pass on).
+        stride: use every ``stride``-th pixel in each direction (static; the pipeline uses 2:
+            4x fewer pixels, log intensities within 0.09 %). The images, the mask and the light
+            model's depth are subsampled and the intrinsics become those of that grid (pixel
+            ``u' = u / stride``: rows 0 and 1 of ``K`` divided by ``stride``), so the light
+            vectors are exactly those of the sampled pixels.
+
+    Traceable: images, mask and the light fields may be traced by an outer ``jax.jit`` (only
+    shapes are checked then; the settings stay static Python numbers).
 
     Returns:
         :class:`IntensityCalibration`.
@@ -74,6 +82,8 @@ def calibrate_intensities(images, lights: NearLights, mask, *, iterations: int =
     Raises:
         ValueError: shapes that do not match, fewer than 3 LEDs, bad settings.
     """
+    if not (isinstance(stride, int) and stride >= 1):
+        raise ValueError(f"stride must be an int >= 1, got {stride!r}")
     images = jnp.asarray(images, jnp.float32)
     mask = jnp.asarray(mask, bool)
     if images.ndim != 3 or images.shape[1:] != mask.shape:
@@ -89,6 +99,9 @@ def calibrate_intensities(images, lights: NearLights, mask, *, iterations: int =
     f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
     canon = NearLights(f32(lights.positions), f32(lights.intensities), f32(lights.mu), f32(lights.depth), f32(lights.K),
                        f32(lights.reference_distance))
+    if stride > 1:
+        images, mask = images[:, ::stride, ::stride], mask[::stride, ::stride]
+        canon = canon._replace(depth=canon.depth[::stride, ::stride], K=canon.K.at[:2].divide(float(stride)))
     e = _calibrate(images, canon, mask, iterations, float(dark), float(cos_min), float(outlier))
     return IntensityCalibration(lights._replace(intensities=e[0]), *e)
 
@@ -107,6 +120,44 @@ def _solve3(M, r):
     return jnp.stack([x0, x1, x2], -1) / det[..., None]
 
 
+def _solve_b(log_e, w, obs, gain, d):
+    """Per-pixel least-squares ``b`` for intensities ``exp(log_e)``: ``(b, A, M_regularised, ok)``."""
+    A = (jnp.exp(log_e) * gain)[..., None] * d  # (H, W, L, 3)
+    M = jnp.einsum("hwl,hwli,hwlj->hwij", w, A, A)
+    r = jnp.einsum("hwl,hwli,hwl->hwi", w, A, obs)
+    ok = jnp.sum(w, -1) >= 3
+    tr = jnp.trace(M, axis1=-2, axis2=-1)[..., None, None]
+    M = jnp.where(ok[..., None, None], M + 1e-6 * tr * jnp.eye(3), jnp.eye(3))
+    b = _solve3(M, r)
+    return jnp.where(ok[..., None], b, 0.0), A, M, ok
+
+
+def _residual_and_jacobian(log_e, w, obs, gain, d):
+    """Residual ``(H W L,)`` of the variable projection (``b`` the per-pixel least-squares
+    solution for these intensities) and its Jacobian ``(H W L, L)`` in ``theta = log e``.
+
+    With ``A_k = e_k g_k d_k``, ``s_k = A_k . b`` and the regularised ``M = sum_k w_k A_k A_k^T
+    + eps tr(.) I``, differentiating ``M b = sum_k w_k A_k o_k`` gives ``db/dtheta_j = w_j M^-1
+    (A_j (o_j - 2 s_j) - 2 eps |A_j|^2 b)``, hence ``dr_k/dtheta_j = -sqrt(w_k) (delta_kj s_k +
+    A_k . db/dtheta_j)``: the exact Jacobian (``jax.jacfwd``'s, tests/normals/test_normals_traced)
+    in closed form, one ``(L, L)`` block per pixel instead of ``L`` forward passes through the
+    solves. Measured, the whole calibration at stride 2 on the demo view (125 x 125 pixels, 8
+    LEDs): 415 -> 130 ms at load 8, 296 -> 192 ms at load 10.5 (old and new back to back)."""
+    b, A, M, ok = _solve_b(log_e, w, obs, gain, d)
+    s = jnp.sum(A * b[..., None, :], -1)  # (H, W, L)
+    sw = jnp.sqrt(w)
+    r = sw * (obs - s)
+    Y = _solve3(M[..., None, :, :], A)  # (H, W, L, 3) M^-1 A_j
+    G = jnp.sum(A[..., :, None, :] * Y[..., None, :, :], -1)  # (H, W, L_k, L_j) A_k . M^-1 A_j
+    Az = jnp.sum(A * _solve3(M, b)[..., None, :], -1)  # (H, W, L) A_k . M^-1 b
+    u = w * (obs - 2.0 * s)
+    v = 2e-6 * w * jnp.sum(A * A, -1)
+    Adb = jnp.where(ok[..., None, None], G * u[..., None, :] - Az[..., :, None] * v[..., None, :], 0.0)
+    L = log_e.shape[0]
+    J = -sw[..., None] * (jnp.eye(L, dtype=s.dtype) * s[..., None] + Adb)
+    return r.reshape(-1), J.reshape(-1, L)
+
+
 @functools.partial(jax.jit, static_argnames=("iterations", "dark", "cos_min", "outlier"))
 def _calibrate(images, lights, mask, iterations, dark, cos_min, outlier):
     e0 = jnp.asarray(lights.intensities, jnp.float32)
@@ -120,23 +171,8 @@ def _calibrate(images, lights, mask, iterations, dark, cos_min, outlier):
     scale = 1.0 / jnp.maximum(jnp.sum(w0 * obs) / jnp.maximum(jnp.sum(w0), 1.0), 1e-12)
     obs = obs * scale
 
-    def solve_b(log_e, w):
-        A = (jnp.exp(log_e) * gain)[..., None] * d  # (H, W, L, 3)
-        M = jnp.einsum("hwl,hwli,hwlj->hwij", w, A, A)
-        r = jnp.einsum("hwl,hwli,hwl->hwi", w, A, obs)
-        ok = jnp.sum(w, -1) >= 3
-        tr = jnp.trace(M, axis1=-2, axis2=-1)[..., None, None]
-        M = jnp.where(ok[..., None, None], M + 1e-6 * tr * jnp.eye(3), jnp.eye(3))
-        b = _solve3(M, r)
-        return jnp.where(ok[..., None], b, 0.0), A
-
-    def residual(log_e, w):
-        # variable projection: b is the per-pixel least-squares solution for these intensities
-        b, A = solve_b(log_e, w)
-        return (jnp.sqrt(w) * (obs - jnp.einsum("hwli,hwi->hwl", A, b))).reshape(-1)
-
     def weights(log_e):
-        b, A = solve_b(log_e, w0)
+        b = _solve_b(log_e, w0, obs, gain, d)[0]
         shade = jnp.einsum("hwli,hwi->hwl", d, b)
         cos = shade / jnp.maximum(jnp.linalg.norm(b, axis=-1, keepdims=True), 1e-12)
         pred = jnp.exp(log_e) * gain * jnp.maximum(shade, 0.0)
@@ -149,8 +185,7 @@ def _calibrate(images, lights, mask, iterations, dark, cos_min, outlier):
 
     def gn(carry, _):
         log_e, w = carry
-        r = residual(log_e, w)
-        J = jax.jacfwd(residual)(log_e, w)  # (P L, L), exact through the per-pixel solves
+        r, J = _residual_and_jacobian(log_e, w, obs, gain, d)  # (P L,), (P L, L)
         JtJ = J.T @ J
         JtJ = JtJ + 1e-6 * jnp.trace(JtJ) / L * jnp.eye(L) + jnp.trace(JtJ) * gauge.T @ gauge
         step = -jnp.linalg.solve(JtJ, J.T @ r)
