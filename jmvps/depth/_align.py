@@ -9,11 +9,19 @@ at the predicted pose afterwards (DESIGN.md, Eq. 3 paragraph). Both are offered 
 * :func:`align_to_standoff` uses only the known distance from the camera to the object (the robot's
   nominal pose) and, optionally, the object's known depth extent.
 
-Both are pure jnp (jittable, differentiable in the prior). Invalid input raises ``ValueError``
-eagerly (a runtime error under jit): NaN/inf in the prior inside the mask, a NaN or negative
-reference depth. Aligned inverse depths below ``1 / max_depth`` (behind or too far, which happens
-when the fit extrapolates) are clamped to ``1 / max_depth`` — a documented fallback that keeps the
-output finite and positive inside the mask.
+Both are pure jnp (jittable, differentiable in the prior) and callable inside an outer
+``jax.jit`` with every array (and ``distance``) traced. Invalid input raises ``ValueError``
+eagerly: NaN/inf in the prior inside the mask, a NaN or negative reference depth. Under a trace
+the values are *not* checked (a check there would need a host callback per call, which the
+compiled per-stop step avoids): a NaN prior pixel inside the mask then makes the fit NaN, and
+reference pixels that are NaN or <= 0 are simply not used (``ref > 0`` selects them).
+Aligned inverse depths below ``1 / max_depth`` (behind or too far, which happens when the fit
+extrapolates) are clamped to ``1 / max_depth`` — a documented fallback that keeps the output
+finite and positive inside the mask.
+
+The robust fit's medians are exact order statistics without a sort (``_order``): the same
+numbers; measured on the demo view (250 x 250), old and new back to back at load 10.5:
+``align_depth_prior(robust=True)`` 217 -> 51 ms, ``align_to_standoff`` 19 -> 6 ms.
 """
 
 from __future__ import annotations
@@ -22,12 +30,12 @@ import functools
 
 from typing import NamedTuple
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ..refine._checks import check_image_shapes, is_traced
+from ._order import _masked_median, _masked_quantile
 
 __all__ = ["AlignedPrior", "align_depth_prior", "align_to_standoff", "inverse_depth_to_depth"]
 
@@ -48,12 +56,13 @@ class AlignedPrior(NamedTuple):
 
 
 def _check_finite_in_mask(x, mask, name):
-    bad = mask & ~jnp.isfinite(x)
+    """Raises if ``x`` is NaN/inf at a mask pixel (concrete inputs only; traced: unchecked)."""
     if is_traced(x, mask):
-        return eqx.error_if(x, jnp.any(bad), f"{name} has NaN/inf values inside the mask")
-    if np.asarray(bad).any():
+        return x
+    bad = np.asarray(mask, bool) & ~np.isfinite(np.asarray(x))
+    if bad.any():
         v, u = np.argwhere(np.asarray(bad))[0]
-        raise ValueError(f"{name} has {int(np.asarray(bad).sum())} NaN/inf values inside the mask (first at (v, u) = ({v}, {u}))")
+        raise ValueError(f"{name} has {int(bad.sum())} NaN/inf values inside the mask (first at (v, u) = ({v}, {u}))")
     return x
 
 
@@ -110,11 +119,11 @@ def align_depth_prior(prior_inv_depth, reference_depth, mask, *, robust: bool = 
     ref = jnp.asarray(reference_depth, p.dtype)
     mask = jnp.asarray(mask).astype(bool)
     p = _check_finite_in_mask(p, mask, "prior_inv_depth")
-    bad_ref = mask & (~jnp.isfinite(ref) | (ref < 0))
-    if is_traced(ref, mask):
-        ref = eqx.error_if(ref, jnp.any(bad_ref), "reference_depth has NaN or negative values inside the mask")
-    elif np.asarray(bad_ref).any():
-        raise ValueError(f"reference_depth has {int(np.asarray(bad_ref).sum())} NaN or negative values inside the mask")
+    if not is_traced(ref, mask):
+        r_np = np.asarray(ref)
+        bad_ref = np.asarray(mask) & (~np.isfinite(r_np) | (r_np < 0))
+        if bad_ref.any():
+            raise ValueError(f"reference_depth has {int(bad_ref.sum())} NaN or negative values inside the mask")
     return _fit_prior(p, ref, mask, robust=bool(robust), iterations=int(iterations), tukey_c=float(tukey_c),
                       max_depth=float(max_depth))
 
@@ -150,22 +159,6 @@ def _fit_prior(p, ref, mask, *, robust, iterations, tukey_c, max_depth):
     return AlignedPrior(depth, s, t)
 
 
-def _masked_median(x, mask):
-    """Median of ``x`` over the mask (jittable: sort with +inf padding); 0 for an empty mask."""
-    n = jnp.sum(mask)
-    xs = jnp.sort(jnp.where(mask, x, jnp.inf).ravel())
-    lo = jnp.clip((n - 1) // 2, 0, xs.size - 1)
-    hi = jnp.clip(n // 2, 0, xs.size - 1)
-    return jnp.where(n > 0, 0.5 * (xs[lo] + xs[hi]), 0.0)
-
-
-def _masked_quantile(x, mask, q):
-    n = jnp.sum(mask)
-    xs = jnp.sort(jnp.where(mask, x, jnp.inf).ravel())
-    i = jnp.clip(jnp.round(q * (n - 1)).astype(jnp.int32), 0, xs.size - 1)
-    return jnp.where(n > 0, xs[i], 0.0)
-
-
 def align_to_standoff(prior_inv_depth, mask, distance, *, depth_extent=None, quantiles=(0.05, 0.95),
                       max_depth: float = 10.0) -> AlignedPrior:
     """Aligns the prior for the first view from the rig's known stand-off (no reference depth).
@@ -182,6 +175,9 @@ def align_to_standoff(prior_inv_depth, mask, distance, *, depth_extent=None, qua
       ``1 / (distance - e/2) - 1 / (distance + e/2)`` (fixing ``s``) and the median to
       ``1 / distance`` (fixing ``t``).
 
+    Traceable (an outer ``jax.jit`` may trace the arrays, ``distance`` and ``depth_extent``;
+    whether ``depth_extent`` is None is static).
+
     Args:
         prior_inv_depth: ``(H, W)`` relative inverse depth, finite in the mask (positive median
             when ``depth_extent`` is None, else ``ValueError``).
@@ -195,29 +191,38 @@ def align_to_standoff(prior_inv_depth, mask, distance, *, depth_extent=None, qua
         :class:`AlignedPrior`.
     """
     check_image_shapes({"prior_inv_depth": (prior_inv_depth, ()), "mask": (mask, ())})
-    if not float(distance) > 0:
-        raise ValueError(f"distance must be > 0 metres, got {distance}")
-    if depth_extent is not None and not 0 < float(depth_extent) < 2 * float(distance):
-        raise ValueError(f"depth_extent must be in (0, 2 * distance), got {depth_extent} (distance {distance})")
+    if not is_traced(distance, depth_extent):
+        if not float(distance) > 0:
+            raise ValueError(f"distance must be > 0 metres, got {distance}")
+        if depth_extent is not None and not 0 < float(depth_extent) < 2 * float(distance):
+            raise ValueError(f"depth_extent must be in (0, 2 * distance), got {depth_extent} (distance {distance})")
     p = jnp.asarray(prior_inv_depth)
     if not jnp.issubdtype(p.dtype, jnp.floating):
         p = p.astype(jnp.float32)
     mask = jnp.asarray(mask).astype(bool)
     p = _check_finite_in_mask(p, mask, "prior_inv_depth")
+    fit, med = _fit_standoff(p, mask, jnp.asarray(distance, p.dtype),
+                             None if depth_extent is None else jnp.asarray(depth_extent, p.dtype),
+                             quantiles=tuple(float(q) for q in quantiles), max_depth=float(max_depth))
+    if depth_extent is None and not is_traced(p, mask, distance) and bool(np.any(np.asarray(mask))) and not float(med) > 0:
+        raise ValueError(f"align_to_standoff without depth_extent needs a positive median prior, got {float(med)}")
+    return fit
+
+
+@functools.partial(jax.jit, static_argnames=("quantiles", "max_depth"))
+def _fit_standoff(p, mask, distance, depth_extent, *, quantiles, max_depth):
+    """The fit of :func:`align_to_standoff` in one compiled call: ``(AlignedPrior, median prior)``."""
     p0 = jnp.where(mask, p, 0.0)
+    med = _masked_median(p0, mask)
     if depth_extent is None:
-        med = _masked_median(p0, mask)
-        if not is_traced(p0, mask) and jnp.any(mask) and not float(med) > 0:
-            raise ValueError(f"align_to_standoff without depth_extent needs a positive median prior, got {float(med)}")
         s = jnp.where(med > 0, (1.0 / distance) / jnp.where(med > 0, med, 1.0), 0.0)
         t = jnp.where(med > 0, 0.0, 1.0 / distance)
     else:
         lo = _masked_quantile(p0, mask, quantiles[0])
         hi = _masked_quantile(p0, mask, quantiles[1])
-        med = _masked_median(p0, mask)
         far, near = 1.0 / (distance + 0.5 * depth_extent), 1.0 / (distance - 0.5 * depth_extent)
         spread = hi - lo
         s = jnp.where(spread > 0, (near - far) / jnp.where(spread > 0, spread, 1.0), 0.0)
         t = 1.0 / distance - s * med
     depth = inverse_depth_to_depth(s * p0 + t, mask, max_depth)
-    return AlignedPrior(depth, jnp.asarray(s), jnp.asarray(t))
+    return AlignedPrior(depth, jnp.asarray(s), jnp.asarray(t)), med

@@ -8,47 +8,146 @@ A relative inverse-depth prior ``p`` gives metric depth ``z = 1 / (s p + t)`` fo
   (:func:`jmvps.geometry.normals_to_log_depth_gradients`), ``r`` minimises the confidence-weighted
   ``sum Λ |grad log z(r) - g(N)|^2`` over pairs of neighbouring mask pixels (a 1-D search);
 * the *scale* ``a`` is fixed by the robot's stand-off: the object's centre, estimated as the point
-  nearest to all normal lines of the aligned surface (:func:`jmvps.lights.object_centre`), is put
-  at distance ``standoff`` from the camera.
+  nearest to all normal lines of the aligned surface (as :func:`jmvps.lights.object_centre`), is
+  put at distance ``standoff`` from the camera.
 
 This is what a robot knows at its first stop (its distance to the object) and what the images
 say (the normals); the paper aligns with "the rig's known stand-off" and leaves the rest open.
+
+The whole alignment is one compiled float32 program whose shapes depend on the image size and a
+static pair capacity only (the valid pairs are packed by a fixed-size ``jnp.nonzero``), so it runs
+inside an outer ``jax.jit`` with every array traced (``max_pairs``).
 """
 
 from __future__ import annotations
+
+import functools
+from typing import Optional
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ..geometry import check_intrinsics, normals_to_log_depth_gradients, pixel_rays
+from ..refine._checks import is_traced
+from ._order import _masked_median
 
 __all__ = ["align_with_normals"]
 
-
-def _pair_terms(p, mask):
-    """Forward differences of ``p`` between horizontally / vertically adjacent mask pixels."""
-    mu = mask[:, 1:] & mask[:, :-1]
-    mv = mask[1:, :] & mask[:-1, :]
-    return mu, mv
+_MIN_PAIRS = 8192  # the smallest eager pair capacity
+_RIDGE = 1e-2  # jmvps.lights.object_centre's default
+_ZOOMS, _ZOOM_POINTS = 2, 64
 
 
-_PAIR_BLOCK = 8192
+def _object_centre(z, K, normals, ridge: float = _RIDGE):
+    """Traced twin of :func:`jmvps.lights.object_centre` with normals: the point nearest to the
+    normal lines ``X_i + s n_i`` of the pixels ``z > 0``, Tikhonov-regularised towards their
+    centroid by ``ridge`` (relative to the mean eigenvalue); the centroid when no normal is valid.
+    ``(3,)`` camera frame, metres."""
+    H, W = z.shape
+    valid = z > 0
+    X = z[..., None] * pixel_rays(K, H, W)
+    cnt = jnp.maximum(jnp.sum(valid), 1)
+    centroid = jnp.sum(jnp.where(valid[..., None], X, 0.0), (0, 1)) / cnt
+    nn = jnp.linalg.norm(normals, axis=-1)
+    ok = valid & (nn > 0.5)
+    n = jnp.where(ok[..., None], normals / jnp.where(ok, nn, 1.0)[..., None], 0.0)
+    okf = ok.astype(z.dtype)
+    # sum_i (I - n_i n_i^T) and sum_i (I - n_i n_i^T) X_i over the valid pixels
+    A = jnp.sum(okf) * jnp.eye(3, dtype=z.dtype) - jnp.einsum("hwi,hwj->ij", n, n)
+    Xo = jnp.where(ok[..., None], X, 0.0)
+    b = jnp.sum(Xo, (0, 1)) - jnp.einsum("hwi,hwj,hwj->i", n, n, Xo)
+    lam = ridge * jnp.trace(A) / 3.0
+    c = jnp.linalg.solve(A + lam * jnp.eye(3, dtype=z.dtype), b + lam * centroid)
+    return jnp.where(jnp.any(ok), c, centroid)
 
 
-@jax.jit
 def _pair_cost(r, dp, pp, gg, ww):
-    """Unnormalised cost of every candidate ``r`` (robust: squared misfit capped at 0.01)."""
+    """Unnormalised cost of every candidate ``r`` (robust: squared misfit capped at 0.01).
+
+    One candidate per loop step (``lax.map`` without batching): measured at 400 candidates x 57k
+    pairs, load 10: 165 ms with batches of 16 (the former setting), 53 ms one at a time."""
     def one(rk):
         e = -dp / (pp + rk) - gg
         return jnp.sum(ww * jnp.minimum(e**2, 0.01))
-    return jax.lax.map(one, r, batch_size=16)
+    return jax.lax.map(one, r)
 
 
-def align_with_normals(prior_inv_depth, normals, confidence, mask, K, standoff: float = None, *,
+@functools.partial(jax.jit, static_argnames=("num_candidates", "max_ratio", "max_pairs", "use_reference"))
+def _align(p, normals, confidence, mask, K, standoff, reference_depth, reference_mask, *, num_candidates, max_ratio,
+           max_pairs, use_reference):
+    """:func:`align_with_normals` after the host checks: ``(depth, info)`` (info of arrays)."""
+    H, W = mask.shape
+    f32 = p.dtype
+    g, valid = normals_to_log_depth_gradients(normals, K)
+    valid = valid & mask
+    # grazing pixels (steep log-depth gradients, large finite-difference error) count less
+    rays = pixel_rays(K, H, W)
+    cos = jnp.abs(jnp.sum(normals * rays, -1)) / jnp.linalg.norm(rays, axis=-1)
+    lam = jnp.where(valid, jnp.clip(confidence, 0.0, 1.0) * cos**2, 0.0)
+    # the pairs of both directions (horizontal then vertical, raster order), packed
+    ok = jnp.concatenate([(valid[:, 1:] & valid[:, :-1]).ravel(), (valid[1:, :] & valid[:-1, :]).ravel()])
+    dp = jnp.concatenate([(p[:, 1:] - p[:, :-1]).ravel(), (p[1:, :] - p[:-1, :]).ravel()])
+    pp = jnp.concatenate([(0.5 * (p[:, 1:] + p[:, :-1])).ravel(), (0.5 * (p[1:, :] + p[:-1, :])).ravel()])
+    gg = jnp.concatenate([(0.5 * (g[:, 1:, 0] + g[:, :-1, 0])).ravel(), (0.5 * (g[1:, :, 1] + g[:-1, :, 1])).ravel()])
+    ww = jnp.concatenate([jnp.minimum(lam[:, 1:], lam[:, :-1]).ravel(), jnp.minimum(lam[1:, :], lam[:-1, :]).ravel()])
+    count = jnp.sum(ok, dtype=jnp.int32)
+    cap = ok.size if max_pairs is None else int(min(max_pairs, ok.size))
+    idx = jnp.nonzero(ok, size=cap, fill_value=0)[0]
+    used = jnp.arange(cap) < count
+    pmed = _masked_median(p, mask)
+    pmin = jnp.min(jnp.where(mask, p, jnp.inf))
+    terms = (jnp.where(used, dp[idx], 0.0), jnp.where(used, pp[idx], pmed), jnp.where(used, gg[idx], 0.0),
+             jnp.where(used, ww[idx], 0.0))
+    wsum = jnp.maximum(jnp.sum(terms[3]), 1e-12)
+
+    def cost(r):
+        # grad log z = -grad p / (p + r) (midpoint value of p for the pair)
+        return _pair_cost(r, *terms) / wsum
+
+    lo = -pmin + 1e-3 * jnp.abs(pmed)
+    hi = max_ratio * jnp.abs(pmed)
+    # log-spaced offsets above the pole at -pmin, then zooms around the best
+    grid = lo + (hi - lo) * jnp.asarray(np.geomspace(1e-5, 1.0, num_candidates), f32)
+    c = cost(grid)
+    k = jnp.argmin(c)
+    t = jnp.asarray(np.linspace(0.0, 1.0, _ZOOM_POINTS), f32)
+    for _ in range(_ZOOMS):
+        a0, a1 = grid[jnp.maximum(k - 1, 0)], grid[jnp.minimum(k + 1, grid.size - 1)]
+        grid = a0 + (a1 - a0) * t
+        c = cost(grid)
+        k = jnp.argmin(c)
+    r = grid[k]
+    z_rel = jnp.where(mask, 1.0 / jnp.maximum(p + r, 1e-12), 0.0)
+    centre = _object_centre(z_rel, K, normals)
+    dist = jnp.linalg.norm(centre)
+    dist = jnp.where(jnp.isfinite(dist) & (dist > 0), dist, _masked_median(z_rel, mask))
+    a = standoff / dist
+    from_reference = jnp.asarray(False)
+    if use_reference:
+        rm = mask & reference_mask & (reference_depth > 0) & jnp.isfinite(reference_depth)
+        from_reference = jnp.sum(rm) >= 10
+        a_ref = _masked_median(jnp.where(rm, reference_depth / jnp.where(rm, z_rel, 1.0), 0.0), rm)
+        a = jnp.where(from_reference, a_ref, a)
+    depth = (a * z_rel).astype(jnp.float32)
+    info = dict(ratio=r, scale=a, residual=jnp.sqrt(c[k]), from_reference=from_reference, num_pairs=jnp.minimum(count, cap),
+                dropped_pairs=count - jnp.minimum(count, cap))
+    return depth, info
+
+
+def align_with_normals(prior_inv_depth, normals, confidence, mask, K, standoff: Optional[float] = None, *,
                        reference_depth=None, reference_mask=None,
-                       num_candidates: int = 400, max_ratio: float = 50.0):
+                       num_candidates: int = 400, max_ratio: float = 50.0, max_pairs: Optional[int] = None):
     """Metric depth from a relative inverse-depth prior, photometric normals and the stand-off.
+
+    Traceable: inside an outer ``jax.jit`` every array (and ``standoff``) may be traced; then only
+    shapes are checked, ``info`` holds JAX scalars, and a view without valid data gives a
+    meaningless (possibly non-finite) depth instead of an error. Whether a reference is given is
+    static. One float32 program per (image size, ``max_pairs``, options). Measured on the demo
+    view (250 x 250, ~54k pairs), old (host float64 NumPy around a compiled cost) and new back to
+    back at load 10.5: 130 -> 57 ms (stand-off), 137 -> 66 ms (reference); the results differ by
+    float32 rounding of the cost (ratio 6e-5, depth 1.3e-5 relative; depth ARD vs ground truth
+    0.01431 both).
 
     Args:
         prior_inv_depth: ``(H, W)`` relative inverse depth (positive inside the mask).
@@ -58,81 +157,71 @@ def align_with_normals(prior_inv_depth, normals, confidence, mask, K, standoff: 
         K: ``(3, 3)`` intrinsics.
         standoff: distance (metres) from the camera to the object's centre (first view).
         reference_depth, reference_mask: instead of the stand-off, fix the scale by the median
-            ratio to a reference depth (later views: the model rendered at the predicted pose).
+            ratio to a reference depth (later views: the model rendered at the predicted pose);
+            with fewer than 10 overlapping pixels the stand-off is used (``info["from_reference"]``
+            says which). Traced, ``standoff`` must then be given (the fallback).
         num_candidates: grid size of the 1-D search over ``r`` (log-spaced, then refined).
         max_ratio: search ``r`` in ``(-min p, max_ratio * median p]``.
+        max_pairs: static capacity of neighbouring valid pixel pairs in the fit (None: every
+            pair of the image, ``2 H W - H - W`` slots; eagerly the default is the mask's pair
+            count rounded up to a power of two, few distinct programs). Pairs beyond it (raster
+            order, vertical pairs last) are left out of the fit and counted in
+            ``info["dropped_pairs"]``; the cost grows with the capacity.
 
     Returns:
         ``(depth, info)``: ``(H, W)`` float32 metric depth (0 outside the mask) and a dict with
-        ``ratio`` (``t / s``), ``scale`` (``a``), ``residual`` (weighted RMS log-gradient misfit).
+        ``ratio`` (``t / s``), ``scale`` (``a``), ``residual`` (weighted RMS log-gradient misfit),
+        ``from_reference``, ``num_pairs`` and ``dropped_pairs`` -- Python numbers eagerly, JAX
+        scalars when traced.
 
     Raises:
-        ValueError: empty mask, non-finite or non-positive prior in the mask, bad ``standoff``.
+        ValueError: empty mask, non-finite or non-positive prior in the mask, bad ``standoff``
+            (eagerly); bad shapes; traced with a reference but without ``standoff``.
     """
-    from ..lights import object_centre
-
-    K = check_intrinsics(K)
-    p = np.asarray(prior_inv_depth, np.float64)
-    mask = np.asarray(mask, bool)
-    if p.shape != mask.shape or p.ndim != 2:
-        raise ValueError(f"prior_inv_depth {p.shape} and mask {mask.shape} must be the same (H, W)")
-    if not mask.any():
-        raise ValueError("align_with_normals: the mask is empty")
-    if reference_depth is None and not (standoff is not None and float(standoff) > 0):
-        raise ValueError(f"standoff must be > 0 metres, got {standoff}")
-    pm = p[mask]
-    if not np.all(np.isfinite(pm)):
-        raise ValueError("prior_inv_depth has NaN/inf inside the mask")
-    g, valid = normals_to_log_depth_gradients(np.asarray(normals, np.float32), np.asarray(K, np.float32))
-    g, valid = np.asarray(g, np.float64), np.asarray(valid) & mask
-    # grazing pixels (steep log-depth gradients, large finite-difference error) count less
-    rays = np.asarray(pixel_rays(np.asarray(K, np.float32), *mask.shape), np.float64)
-    cos = np.abs(np.sum(np.asarray(normals, np.float64) * rays, -1)) / np.linalg.norm(rays, axis=-1)
-    lam = np.where(valid, np.clip(np.asarray(confidence, np.float64), 0, 1) * cos**2, 0.0)
-    mu, mv = _pair_terms(p, valid)
-    pmin, pmed = float(pm.min()), float(np.median(pm))
-    if pmin + max_ratio * abs(pmed) <= 0:
-        raise ValueError("prior_inv_depth must have a positive median inside the mask")
-    # the pairs of both directions, padded (weight 0, p = median) to a multiple of _PAIR_BLOCK:
-    # few distinct shapes, hence few compilations of the cost
-    dp = np.concatenate([(p[:, 1:] - p[:, :-1])[mu], (p[1:, :] - p[:-1, :])[mv]])
-    pp = np.concatenate([0.5 * (p[:, 1:] + p[:, :-1])[mu], 0.5 * (p[1:, :] + p[:-1, :])[mv]])
-    gg = np.concatenate([0.5 * (g[:, 1:, 0] + g[:, :-1, 0])[mu], 0.5 * (g[1:, :, 1] + g[:-1, :, 1])[mv]])
-    ww = np.concatenate([np.minimum(lam[:, 1:], lam[:, :-1])[mu], np.minimum(lam[1:, :], lam[:-1, :])[mv]])
-    n = max(-(-len(dp) // _PAIR_BLOCK), 1) * _PAIR_BLOCK
-    pad = lambda a, fill: np.concatenate([a, np.full(n - len(a), fill)]).astype(np.float32)  # noqa: E731
-    terms = (pad(dp, 0.0), pad(pp, pmed), pad(gg, 0.0), pad(ww, 0.0))
-    wsum = max(float(ww.sum()), 1e-12)
-
-    def cost(r):
-        # grad log z = -grad p / (p + r) (midpoint value of p for the pair)
-        return np.asarray(_pair_cost(jnp.asarray(r, jnp.float32), *terms), np.float64) / wsum
-
-    lo = -pmin + 1e-3 * abs(pmed)
-    hi = max_ratio * abs(pmed)
-    # log-spaced offsets above the pole at -pmin, then two zooms around the best
-    grid = lo + (hi - lo) * np.geomspace(1e-5, 1.0, num_candidates)
-    c = cost(grid)
-    k = int(np.argmin(c))
-    for _ in range(2):
-        a0, a1 = grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)]
-        grid = np.linspace(a0, a1, 64)
-        c = cost(grid)
-        k = int(np.argmin(c))
-    r = float(grid[k])
-    z_rel = np.where(mask, 1.0 / np.maximum(p + r, 1e-12), 0.0)
-    if reference_depth is not None:
-        ref = np.asarray(reference_depth, np.float64)
-        rm = mask & np.asarray(reference_mask, bool) & (ref > 0) & np.isfinite(ref)
-        if rm.sum() >= 10:
-            a = float(np.median(ref[rm] / z_rel[rm]))
-            return (a * z_rel).astype(np.float32), dict(ratio=r, scale=a, residual=float(np.sqrt(c[k])))
+    traced = is_traced(prior_inv_depth, normals, confidence, mask, K, standoff, reference_depth, reference_mask)
+    p = jnp.asarray(prior_inv_depth, jnp.float32)
+    H, W = jnp.shape(mask)
+    if p.shape != (H, W) or p.ndim != 2 or jnp.shape(normals) != (H, W, 3) or jnp.shape(confidence) != (H, W):
+        raise ValueError(f"prior_inv_depth {p.shape}, normals {jnp.shape(normals)}, confidence {jnp.shape(confidence)} "
+                         f"and mask {jnp.shape(mask)} must be (H, W), (H, W, 3), (H, W), (H, W)")
+    use_reference = reference_depth is not None
+    if use_reference and (jnp.shape(reference_depth) != (H, W) or jnp.shape(reference_mask) != (H, W)):
+        raise ValueError(f"reference_depth {jnp.shape(reference_depth)} and reference_mask {jnp.shape(reference_mask)} "
+                         f"must be (H, W) = {(H, W)}")
+    if max_pairs is not None and not (isinstance(max_pairs, (int, np.integer)) and max_pairs >= 1):
+        raise ValueError(f"max_pairs must be a static int >= 1 or None, got {max_pairs!r}")
+    if traced:
+        if jnp.shape(K) != (3, 3):
+            raise ValueError(f"K must have shape (3, 3), got {jnp.shape(K)}")
         if standoff is None:
-            raise ValueError("align_with_normals: the reference depth overlaps the mask in fewer than 10 pixels")
-    centre = object_centre(z_rel, K, np.asarray(normals, np.float64))
-    dist = float(np.linalg.norm(centre))
-    if not np.isfinite(dist) or dist <= 0:
-        dist = float(np.median(z_rel[mask]))
-    a = float(standoff) / dist
-    depth = (a * z_rel).astype(np.float32)
-    return depth, dict(ratio=r, scale=a, residual=float(np.sqrt(c[k])))
+            raise ValueError("align_with_normals under a trace needs standoff (also the fallback of a reference)")
+    else:
+        K = check_intrinsics(K)
+        m = np.asarray(mask, bool)
+        if not m.any():
+            raise ValueError("align_with_normals: the mask is empty")
+        if not use_reference and not (standoff is not None and float(standoff) > 0):
+            raise ValueError(f"standoff must be > 0 metres, got {standoff}")
+        pm = np.asarray(p)[m]
+        if not np.all(np.isfinite(pm)):
+            raise ValueError("prior_inv_depth has NaN/inf inside the mask")
+        if float(pm.min()) + max_ratio * abs(float(np.median(pm))) <= 0:
+            raise ValueError("prior_inv_depth must have a positive median inside the mask")
+        if max_pairs is None:
+            # a power of two >= the mask's pairs (which bound the valid ones), at most every slot:
+            # few distinct programs over a capture whose masks grow and shrink
+            n = int((m[:, 1:] & m[:, :-1]).sum() + (m[1:, :] & m[:-1, :]).sum())
+            max_pairs = min(max(_MIN_PAIRS, 1 << (n - 1).bit_length()), 2 * H * W - H - W)
+    depth, info = _align(
+        p, jnp.asarray(normals, jnp.float32), jnp.asarray(confidence, jnp.float32), jnp.asarray(mask, bool),
+        jnp.asarray(K, jnp.float32), jnp.asarray(jnp.nan if standoff is None else standoff, jnp.float32),
+        jnp.asarray(reference_depth, jnp.float32) if use_reference else None,
+        jnp.asarray(reference_mask, bool) if use_reference else None,
+        num_candidates=int(num_candidates), max_ratio=float(max_ratio), max_pairs=None if max_pairs is None else int(max_pairs),
+        use_reference=use_reference)
+    if traced:
+        return depth, info
+    if use_reference and not bool(info["from_reference"]) and standoff is None:
+        raise ValueError("align_with_normals: the reference depth overlaps the mask in fewer than 10 pixels")
+    info = {k: (bool(v) if k == "from_reference" else int(v) if k.endswith("pairs") else float(v)) for k, v in info.items()}
+    return np.asarray(depth), info

@@ -29,6 +29,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from ._order import _masked_order_statistics, median_over_axis
+
 __all__ = ["DepthNetConfig", "DepthNet", "DepthModel", "InverseDepthPredictor", "normalize_image",
            "predict_inverse_depth", "median_image"]
 
@@ -106,19 +108,40 @@ def median_image(images):
         images: ``(..., L, H, W)`` one image per LED.
 
     Returns:
-        ``(..., H, W)``.
+        ``(..., H, W)``; the numbers of ``jnp.median`` from a min/max sorting network over the
+        ``L`` images instead of a sort (8 x 250 x 250, load 10.5: 28.8 -> 11.9 ms).
     """
-    return jnp.median(jnp.asarray(images), axis=-3)
+    return _median_images(jnp.asarray(images))
+
+
+@jax.jit
+def _median_images(images):
+    return median_over_axis(images, axis=-3)
 
 
 def normalize_image(image, mask):
-    """Divides by the 99th percentile of the mask pixels (exposure invariance); 0 outside the mask."""
+    """Divides by the 99th percentile of the mask pixels (exposure invariance); 0 outside the mask.
+
+    The percentile is ``jnp.nanpercentile``'s (linear interpolation) from exact order statistics
+    (``_order``), not a sort of the whole image."""
     image = jnp.asarray(image, jnp.float32)
     mask = jnp.asarray(mask).astype(bool)
-    vals = jnp.where(mask, image, jnp.nan)
-    p99 = jnp.nanpercentile(vals, 99.0)
+    p99 = _masked_percentile(image, mask & ~jnp.isnan(image), 99.0)
     p99 = jnp.where(jnp.isfinite(p99) & (p99 > 0), p99, 1.0)
     return jnp.where(mask, image / p99, 0.0)
+
+
+def _masked_percentile(x, mask, q: float):
+    """``jnp.nanpercentile(where(mask, x, nan), q)`` (linear interpolation between the two order
+    statistics around ``q / 100 (n - 1)``) from exact order statistics instead of a sort; NaN for
+    an empty mask, as ``nanpercentile``."""
+    n = jnp.sum(mask).astype(x.dtype)
+    pos = jnp.asarray(q / 100.0, x.dtype) * (n - 1)
+    lo, hi = jnp.floor(pos), jnp.ceil(pos)
+    w_hi = pos - lo
+    w_lo = 1 - w_hi
+    v = _masked_order_statistics(x, mask, jnp.stack([lo, hi]).astype(jnp.int32))
+    return jnp.where(n > 0, v[0] * w_lo + v[1] * w_hi, jnp.nan)
 
 
 def _network_input(image, mask, size: int):
