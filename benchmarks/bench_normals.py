@@ -2,6 +2,13 @@
 
     python benchmarks/bench_normals.py                    # CNN-PS timed on --cnnps-pixels pixels
     python benchmarks/bench_normals.py --cnnps-full       # CNN-PS on the whole view (minutes)
+    python benchmarks/bench_normals.py --stages           # the per-view calls of the demo, one by one
+
+``--stages`` times, at the demo size (the first view of ``simulate_capture(make_object("sculpture",
+seed=0), SimConfig(num_stops=2))``, 250 x 250, 8 LEDs, near-field lights at the true depth), each
+call of the normals and depth-prior stages warm (median of ``--repeats``), eagerly and inside one
+outer ``jax.jit`` with every array traced (the way ``jmvps.step`` calls them); it writes
+``benchmarks/results/normals_stages.json``.
 
 Renders a procedural sphere (``jmvps.sim``) close enough to fill the frame, then times
 ``estimate_normals`` (after one warm-up call, median of ``--repeats``) for robust least squares,
@@ -14,11 +21,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import pathlib
 import platform
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from jmvps.normals import NearLights, estimate_normals
@@ -35,6 +44,66 @@ def _time(fn, repeats):
     return float(np.median(ts))
 
 
+def stages(repeats: int, out_path: str):
+    """Per-call warm timings of the normals and depth-prior stages at the demo size."""
+    from jmvps import depth as dm
+    from jmvps import normals as nm
+    from jmvps.sim import simulate_capture
+
+    config = SimConfig(num_stops=2)
+    cap, gt = simulate_capture(make_object("sculpture", seed=0), config)
+    view, g = cap.views[0], gt.views[0]
+    images, mask, K = jnp.asarray(view.images, jnp.float32), jnp.asarray(view.mask, bool), np.asarray(config.K, np.float32)
+    mask_np = np.asarray(view.mask, bool)
+    ids = config.fired_led_ids
+    lights = nm.NearLights(jnp.asarray(config.ring.positions(ids), jnp.float32),
+                           jnp.asarray(config.ring.led_intensities(ids), jnp.float32), float(config.ring.mu),
+                           jnp.asarray(g.depth, jnp.float32), jnp.asarray(K), 0.1)
+    net = nm.load_pretrained("sparsenet")
+    model, params = dm.load_depth_model()
+    key = jax.random.PRNGKey(0)
+    ref = jnp.asarray(g.depth, jnp.float32) * 1.01
+    n, c = estimate_normals(images, lights, mask, key=key, K=K, num_samples=10, net=net)
+    inv = model.predict(params, dm.median_image(images), mask)
+    P = int(mask_np.sum())
+    cap_px = 32768  # capacity of the traced normals (the demo's masks: ~27k pixels)
+    cap_pairs = 65536  # and of the traced align_with_normals (~54k pairs)
+    calls = {
+        "estimate_normals sparse S=10": (
+            lambda: estimate_normals(images, lights, mask, key=key, K=K, num_samples=10, net=net),
+            lambda im, lt, m, k, prm: estimate_normals(im, lt, m, key=k, K=lt.K, num_samples=10, net=net._replace(params=prm),
+                                                       max_pixels=cap_px),
+            (images, lights, mask, key, net.params)),
+        "calibrate_intensities stride 2": (
+            lambda: nm.calibrate_intensities(images, lights, mask, stride=2).intensities,
+            lambda im, lt, m: nm.calibrate_intensities(im, lt, m, stride=2).intensities, (images, lights, mask)),
+        "median_image": (lambda: dm.median_image(images), dm.median_image, (images,)),
+        "DepthNet predict": (lambda: model.predict(params, dm.median_image(images), mask),
+                             lambda prm, im, m: model.predict(prm, dm.median_image(im), m), (params, images, mask)),
+        "align_depth_prior robust": (lambda: dm.align_depth_prior(inv, ref, mask, robust=True).depth,
+                                     lambda p, r, m: dm.align_depth_prior(p, r, m, robust=True).depth, (inv, ref, mask)),
+        "align_to_standoff": (lambda: dm.align_to_standoff(inv, mask, 0.08).depth,
+                              lambda p, m, d: dm.align_to_standoff(p, m, d).depth, (inv, mask, jnp.float32(0.08))),
+        "align_with_normals standoff": (
+            lambda: dm.align_with_normals(inv, n, c, mask_np, K, 0.1)[0],
+            lambda p, n, c, m, K, d: dm.align_with_normals(p, n, c, m, K, d, max_pairs=cap_pairs)[0],
+            (inv, jnp.asarray(n), jnp.asarray(c), mask, jnp.asarray(K), jnp.float32(0.1))),
+    }
+    rows = []
+    for name, (eager, traced, args) in calls.items():
+        jitted = jax.jit(traced)
+        t_e = _time(lambda: jax.block_until_ready(eager()), repeats)
+        t_j = _time(lambda: jax.block_until_ready(jitted(*args)), repeats)
+        rows.append(dict(call=name, eager_ms=round(1e3 * t_e, 2), outer_jit_ms=round(1e3 * t_j, 2)))
+        print(f"{name:<34} eager {1e3 * t_e:8.1f} ms   inside jit {1e3 * t_j:8.1f} ms", flush=True)
+    load = os.getloadavg()
+    print(f"{P} object pixels; load {load[0]:.1f} {load[1]:.1f} {load[2]:.1f}")
+    out = pathlib.Path(out_path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(dict(image_size=list(mask_np.shape), object_pixels=P, load=list(load), results=rows), indent=2))
+    print(f"wrote {out}")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--num-samples", type=int, default=10)
@@ -42,7 +111,10 @@ def main(argv=None):
     ap.add_argument("--cnnps-pixels", type=int, default=2048)
     ap.add_argument("--cnnps-full", action="store_true")
     ap.add_argument("--out", default="benchmarks/results/normals.json")
+    ap.add_argument("--stages", action="store_true", help="time the per-view normals / depth-prior calls (see above)")
     args = ap.parse_args(argv)
+    if args.stages:
+        return stages(args.repeats, str(pathlib.Path(args.out).with_name("normals_stages.json")))
 
     config = SimConfig(num_stops=1, distance=0.06, material="glossy")
     view, gt = next(simulate_views(make_object("sphere"), config, seed=0))
