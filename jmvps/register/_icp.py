@@ -23,6 +23,22 @@ to scale (shape from normals, a monocular prior) cannot be fixed by aligning it 
 pose: a scale error and a shift along the optical axis look alike except for the magnification,
 so alternating "rescale, then rigid ICP" stalls; the joint solve lets the object's extent decide.
 
+Degeneracy (Zhang, Kaess & Singh, "On degeneracy of optimization-based state estimation
+problems", ICRA 2016): on a sphere the rotations about its centre, on a plane the in-plane
+motions, leave the point-to-plane residual unchanged; Gauss-Newton then moves along them on noise
+and model error alone (measured: a 6-view 64-px sphere capture drifted 10-17 deg from the truth
+while the odometry was within 1.6 deg). The surface's information ``A_s`` (rows
+``[n, Y x n]`` of the surface points ``Y`` and normals ``n``: the live points with the live
+normals when those are given, else the matched reference points; so that a misaligned start does
+not hide the degeneracy) is compared with the displacement metric ``D = sum_i w_i G_i^T G_i``
+(``G_i`` maps the increment to the displacement of point ``i``): the generalised eigenvalues of
+``A_s x = lambda D x`` are unit-free, ``lambda = sum w (n . delta)^2 / sum w |delta|^2`` in
+``[0, 1]`` (translations in metres and rotations times the points' lever arm, so one threshold
+serves any object size and stand-off). Directions with ``lambda < degeneracy_threshold`` get no
+increment (solution remapping: the step is constrained orthogonal to them in the metric of
+``remap_lever``), so the estimate keeps its initial guess (the robot's odometry) there and still
+corrects the other directions; the result reports their count and the smallest ``lambda``.
+
 Robust weights ``w_i`` are the Geman-McClure or TLS weights of :mod:`jmvps.register._robust`
 at ``mu = 1`` / ``mu -> inf`` with the level's inlier bound ``c_l`` (IRLS), times a hard gate
 ``|T X_i - Y_i| <= max_distance_l`` and a normal-compatibility gate. Coarse-to-fine: level ``l``
@@ -89,8 +105,27 @@ class IcpConfig:
         estimate_scale: also estimate a scale of the live depth (point-to-plane only); the
             result's ``scale`` multiplies the live depth.
         max_scale_jump: ``POSE_JUMP`` when ``|log scale|`` exceeds this.
-        min_condition: ``DEGENERATE`` when the point-to-plane information matrix's smallest /
-            largest eigenvalue (after scaling rotations by the scene depth) is below this.
+        min_condition: with ``degeneracy_threshold = 0`` only: ``DEGENERATE`` when the
+            point-to-plane information matrix's smallest / largest eigenvalue (after scaling
+            rotations by the scene depth) is below this.
+        degeneracy_threshold: point-to-plane directions whose normalised eigenvalue (module
+            docstring, "Degeneracy") is below this are degenerate: the Gauss-Newton increment
+            does not move along them (solution remapping), so the estimate keeps the initial
+            guess (odometry) there, and the result counts them (``degenerate_dims``). 0 turns
+            the remapping off (the plain solve and the ``min_condition`` test). Measured
+            (64 px, 0.1 m stand-off, 4 cm objects): a sphere's three rotations about its centre
+            6e-6 ... 1.2e-4 (exact depth, normals from depth), 2.6e-5 ... 1.1e-4 (a pipeline
+            capture's refined depth with photometric normals; 2.5e-4 with normals from that
+            depth); a plane's three in-plane motions 0; the smallest of the procedural blob,
+            the register tests' bumpy blob and the sculpture 1.2e-3, 1.1e-3 and 3.3e-3.
+        remap_lever: metres of camera-centre displacement that cost as much as one radian of
+            rotation when the remapped estimate is kept nearest to the initial guess along the
+            degenerate directions (the posterior mode when this is the odometry's
+            ``sigma_translation / sigma_rotation``; default 0.23 m = 2 mm / 0.5 deg, the
+            simulator's odometry noise per stop). Large values keep the rotation at the guess.
+        max_degenerate_dims: with ``degeneracy_threshold > 0``: ``DEGENERATE`` when more
+            directions than this are degenerate (a sphere or a plane has 3; the estimate then
+            still corrects the others, so it is accepted by default).
     """
 
     strides: tuple[int, ...] = (4, 2, 1)
@@ -109,6 +144,9 @@ class IcpConfig:
     max_rotation_jump: float = 0.35
     max_translation_jump: float = 0.05
     min_condition: float = 1e-6
+    degeneracy_threshold: float = 5e-4
+    remap_lever: float = 0.23
+    max_degenerate_dims: int = 3
     estimate_scale: bool = False
     max_scale_jump: float = 0.15
 
@@ -123,6 +161,10 @@ class IcpConfig:
             raise ValueError(f"IcpConfig.metric must be 'point_to_plane' or 'point_to_point', got {self.metric!r}")
         if self.kernel not in ("gm", "tls"):
             raise ValueError(f"IcpConfig.kernel must be 'gm' or 'tls', got {self.kernel!r}")
+        if not 0.0 <= self.degeneracy_threshold < 1.0:
+            raise ValueError(f"IcpConfig.degeneracy_threshold must lie in [0, 1), got {self.degeneracy_threshold}")
+        if not self.remap_lever > 0:
+            raise ValueError(f"IcpConfig.remap_lever must be > 0 metres, got {self.remap_lever}")
         if self.estimate_scale and self.metric != "point_to_plane":
             raise ValueError("IcpConfig.estimate_scale needs metric='point_to_plane'")
 
@@ -155,6 +197,15 @@ class IcpResult(NamedTuple):
             (left increment of ``T_ref_cam``, ``(v, omega)`` order), metres^-2.
         scale: ``()`` scale of the live depth (1 unless ``estimate_scale``; on failure in
             :func:`track`, 1).
+        degenerate_dims: ``()`` int32 number of point-to-plane directions (of 6, or 7 with
+            ``estimate_scale``) whose normalised eigenvalue at the solution is below
+            ``IcpConfig.degeneracy_threshold`` (module docstring, "Degeneracy"): 3 on a sphere
+            (rotations about its centre) or a plane (in-plane motion), 0 on a generic object.
+            With the remapping on (point-to-plane; point-to-point only reports the count) the
+            estimate keeps the initial guess along them.
+        min_eigenvalue: ``()`` smallest normalised eigenvalue at the solution, in ``[0, 1]``
+            (the fraction of the mean squared point displacement along the weakest direction
+            that shows in the point-to-plane residual).
     """
 
     T_world_cam: jnp.ndarray
@@ -165,6 +216,8 @@ class IcpResult(NamedTuple):
     num_correspondences: jnp.ndarray
     information: jnp.ndarray
     scale: jnp.ndarray = 1.0
+    degenerate_dims: jnp.ndarray = 0
+    min_eigenvalue: jnp.ndarray = 1.0
 
 
 def make_reference(depth, K, T_world_ref, normals=None) -> IcpReference:
@@ -328,18 +381,148 @@ def _kernel_weight(kernel, r, c):
     return tls_weight(r, c, 1e8)
 
 
-def _point_to_plane_system(Xr, n, d, w, t=None):
+def _point_to_plane_system(Xr, n, d, w, t=None, *, Y=None, n_s=None):
     """``A = J^T W J``, ``g = J^T W r`` and ``r`` of the point-to-plane residual from one
     ``(k, N) x (N, k)`` product of the stacked ``[J^T; r]`` (``(3, N)`` inputs; ``t`` adds the
-    scale column)."""
+    scale column: ``T[:3, 3]``).
+
+    With surface points ``Y`` (and their normals ``n_s``, default ``n``) also returns the
+    surface's information ``A_s`` (the rows ``[n_s, Y x n_s (, n_s . (Y - t))]``: the degeneracy
+    of one surface itself, not blurred by the live points' misalignment before convergence) and
+    its displacement metric ``D`` (:func:`_displacement_metric` of ``Y``), from the same product.
+    """
     r = _dot3(n, d)
-    rows = [n[0], n[1], n[2], Xr[1] * n[2] - Xr[2] * n[1], Xr[2] * n[0] - Xr[0] * n[2], Xr[0] * n[1] - Xr[1] * n[0]]
+    cross = lambda P, m: [P[1] * m[2] - P[2] * m[1], P[2] * m[0] - P[0] * m[2], P[0] * m[1] - P[1] * m[0]]
+    rows = [n[0], n[1], n[2]] + cross(Xr, n)
     if t is not None:  # scale column: d/dsigma of T (e^sigma X) = R e^sigma X = Xr - t
         rows.append(_dot3(n, Xr - t[:, None]))
-    M = jax.lax.optimization_barrier(jnp.stack(rows + [r]))
-    B = jnp.einsum("in,jn->ij", M * w, M)
     nx = len(rows)
-    return B[:nx, :nx], B[:nx, nx], r
+    extra = [r]
+    own = n_s is not None
+    n_s = n if n_s is None else n_s
+    if Y is not None:  # surface rows [(n_s,) Y x n_s (, n_s . (Y - t))] and moments [1, Y]
+        extra += (list(n_s) if own else []) + cross(Y, n_s) + ([_dot3(n_s, Y - t[:, None])] if t is not None else [])
+        extra += [jnp.ones_like(r), Y[0], Y[1], Y[2]]
+    M = jax.lax.optimization_barrier(jnp.stack(rows + extra))
+    B = jnp.einsum("in,jn->ij", M * w, M)
+    if Y is None:
+        return B[:nx, :nx], B[:nx, nx], r
+    k0 = nx + 1  # first surface row
+    surf = jnp.array((list(range(k0, k0 + nx)) if own else [0, 1, 2] + list(range(k0, k0 + nx - 3))))
+    A_s = B[surf[:, None], surf[None, :]]
+    m0 = k0 + (nx if own else nx - 3)
+    mom = B[m0:, m0:]  # [[S0, S1^T], [S1, S2]] of Y
+    D = _displacement_metric(mom[0, 0], mom[1:, 0], mom[1:, 1:], t)
+    return B[:nx, :nx], B[:nx, nx], r, A_s, D
+
+
+def _cross_matrix(a):
+    z = jnp.zeros_like(a[0])
+    return jnp.stack([jnp.stack([z, -a[2], a[1]]), jnp.stack([a[2], z, -a[0]]), jnp.stack([-a[1], a[0], z])])
+
+
+def _displacement_metric(S0, S1, S2, t=None):
+    """``D = sum_i w_i G_i^T G_i``: the weighted sum of squared point displacements of an
+    increment, ``xi^T D xi = sum_i w_i |G_i xi|^2``.
+
+    ``G_i = [I, -[X_i]x (, X_i - t)]`` (``(3, 6)`` or ``(3, 7)``) maps the left increment
+    ``(v, omega (, sigma))`` to the first-order displacement ``v + omega x X_i (+ sigma (X_i - t))``
+    of the point ``X_i`` (reference frame); the point-to-plane Jacobian row is ``n_i^T G_i``.
+    Built from the moments ``S0 = sum w``, ``S1 = sum w X`` ``(3,)`` and ``S2 = sum w X X^T``
+    ``(3, 3)`` (metres^0, ^1, ^2).
+    """
+    eye = jnp.eye(3, dtype=S2.dtype)
+    q = jnp.trace(S2)
+    C = _cross_matrix(S1)
+    top = jnp.concatenate([S0 * eye, -C], 1)
+    bottom = jnp.concatenate([C, q * eye - S2], 1)
+    D = jnp.concatenate([top, bottom], 0)
+    if t is None:
+        return D
+    col = jnp.concatenate([S1 - S0 * t, -jnp.cross(S1, t)])  # sum w G^T (X - t)
+    corner = q - 2.0 * jnp.dot(t, S1) + S0 * jnp.dot(t, t)  # sum w |X - t|^2
+    return jnp.concatenate([jnp.concatenate([D, col[:, None]], 1), jnp.concatenate([col, corner[None]])[None]], 0)
+
+
+def _whitener(D):
+    """``L^-1`` with ``L L^T = D`` (Cholesky; a trace-relative floor keeps an empty ``D`` finite)."""
+    nx = D.shape[0]
+    eye = jnp.eye(nx, dtype=D.dtype)
+    L = jnp.linalg.cholesky(D + (1e-7 * jnp.trace(D) / nx + 1e-30) * eye)
+    return jax.scipy.linalg.solve_triangular(L, eye, lower=True)
+
+
+def _normalized_eigenvalues(A, D):
+    """Eigenvalues of ``A`` relative to the displacement metric ``D``: the generalised problem
+    ``A x = lambda D x``, ascending, each in ``[0, 1]`` when ``A`` and ``D`` come from the same
+    weights (``lambda = sum w (n . delta)^2 / sum w |delta|^2`` along ``x``; unit-free, so one
+    threshold serves translations and rotations at any object size and stand-off).
+
+    Args:
+        A: ``(k, k)`` point-to-plane information ``J^T W J``.
+        D: ``(k, k)`` :func:`_displacement_metric` of the same points and weights.
+
+    Returns:
+        ``(k,)`` ascending.
+    """
+    Li = _whitener(D)
+    B = Li @ A @ Li.T
+    return jnp.linalg.eigvalsh(0.5 * (B + B.T))
+
+
+def _remap_metric(t, lever, D):
+    """The metric ``P`` in which the remapped estimate stays nearest to its initial guess: the
+    squared displacement of the live camera centre ``t`` (reference frame; ``v + omega x t`` under
+    the left increment) plus ``lever^2 |omega|^2`` (with the scale column: ``sigma^2`` times the
+    points' mean squared distance from the live centre, read off ``D``)."""
+    G = jnp.concatenate([jnp.eye(3, dtype=D.dtype), -_cross_matrix(t)], 1)
+    P = G.T @ G + jnp.diag(jnp.concatenate([jnp.zeros(3, D.dtype), jnp.full(3, lever * lever, D.dtype)]))
+    if D.shape[0] == 6:
+        return P
+    z = jnp.zeros((6, 1), D.dtype)
+    return jnp.concatenate([jnp.concatenate([P, z], 1), jnp.concatenate([z.T, (D[6, 6] / jnp.maximum(D[0, 0], 1e-30))[None, None]], 1)], 0)
+
+
+def _remapped_step(A, g, A_s, D, P, threshold):
+    """Gauss-Newton increment that does not move along degenerate directions (Zhang, Kaess & Singh,
+    "On degeneracy of optimization-based state estimation problems", ICRA 2016, solution
+    remapping).
+
+    Degenerate directions ``x_k`` are the eigenvectors of ``A_s x = lambda D x`` (the tested
+    surface's information and displacement metric) with ``lambda < threshold``
+    (:func:`_normalized_eigenvalues`). The increment minimises the
+    linearised cost ``xi^T A xi / 2 + g^T xi`` subject to ``x_k^T P xi = 0``: it moves only
+    ``P``-orthogonally to the degenerate set, so the estimate is the member of the family of
+    equally good poses nearest to the initial guess in the metric ``P`` (:func:`_remap_metric`;
+    with the odometry's precision as ``P`` this is the posterior mode). Solved as one KKT system
+    of static size (a multiplier per eigenvector, pinned to 0 for the well-constrained ones). The
+    eigenvectors are held constant for differentiation (the choice of subspace is discrete, and
+    ``eigh``'s derivative is singular at the repeated near-zero eigenvalues of a sphere or a
+    plane), so gradients flow through ``A`` and ``g``.
+
+    Args:
+        A: ``(k, k)`` damped information; g: ``(k,)`` gradient ``J^T W r``; A_s, D: ``(k, k)``
+        surface information and displacement metric; P: ``(k, k)`` remapping metric;
+        threshold: normalised eigenvalue.
+
+    Returns:
+        ``(xi, num_degenerate)``.
+    """
+    nx = A.shape[0]
+    Li = _whitener(D)
+    B = Li @ A_s @ Li.T
+    lam, U = jnp.linalg.eigh(jax.lax.stop_gradient(0.5 * (B + B.T)))
+    deg = lam < threshold
+    rows = jax.lax.stop_gradient((Li.T @ U).T @ P)  # (k, k): x_k^T P
+    rows = rows / jnp.maximum(jnp.linalg.norm(rows, axis=1, keepdims=True), 1e-30)
+    rows = jnp.where(deg[:, None], rows, 0.0)
+    scale = jnp.trace(A) / nx  # multipliers on the scale of A (conditioning of the KKT matrix)
+    kkt = jnp.concatenate([
+        jnp.concatenate([A, scale * rows.T], 1),
+        jnp.concatenate([scale * rows, scale * jnp.diag(jnp.where(deg, 0.0, 1.0).astype(A.dtype))], 1),
+    ], 0)
+    sol = jnp.linalg.solve(kkt, jnp.concatenate([-g, jnp.zeros(nx, A.dtype)]))
+    return sol[:nx], jnp.sum(deg).astype(jnp.int32)
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
@@ -377,6 +560,7 @@ def icp(depth, K, reference: IcpReference, T_world_cam_init, *, config: IcpConfi
     T = invert_pose(T_world_ref) @ T_world_cam_init  # T_ref_cam
     log_s = jnp.zeros((), dtype)
     nx = 7 if config.estimate_scale else 6
+    remap = config.degeneracy_threshold > 0
     out = None
     for level, (stride, iters, max_dist, c) in enumerate(
         zip(config.strides, config.iterations, config.max_distances, config.noise_bounds)
@@ -385,6 +569,12 @@ def icp(depth, K, reference: IcpReference, T_world_cam_init, *, config: IcpConfi
         X, live_valid, idx, _ = _select_points(d_l, _level_intrinsics(K, stride), config.max_points)
         n_live = None if normals is None else jnp.asarray(normals, dtype)[::stride, ::stride].reshape(-1, 3)[idx].T
         corr = lambda T_, ls: _correspond(T_, ls, X, n_live, live_valid, K, table, depth.shape, config, max_dist)
+        # the surface whose degeneracy is tested: the live one when its normals are given (e.g.
+        # photometric normals; a model rendered from a TSDF has rim and truncation artefacts that
+        # make a sphere look like a blob: min eigenvalue ~1e-3 against ~3e-5 with live normals,
+        # measured on a 64-px sphere capture), else the reference
+        surface = lambda T_, Xr, Y: (dict(Y=Y) if n_live is None
+                                     else dict(Y=Xr, n_s=_transform(T_.at[:3, 3].set(0.0), n_live)))
 
         def step(_, state):
             T_, ls = state
@@ -394,19 +584,30 @@ def icp(depth, K, reference: IcpReference, T_world_cam_init, *, config: IcpConfi
                 sol = weighted_procrustes(X.T, Y.T, w)
                 return jnp.where(sol.code == 0, sol.T_dst_src, T_), ls
             w = jnp.where(ok, _kernel_weight(config.kernel, jnp.abs(_dot3(n, d)), c), 0.0)
-            A, g, _ = _point_to_plane_system(Xr, n, d, w, T_[:3, 3] if config.estimate_scale else None)
+            t_ = T_[:3, 3] if config.estimate_scale else None
+            if remap:
+                A, g, _, A_s, D = _point_to_plane_system(Xr, n, d, w, t_, **surface(T_, Xr, Y))
+            else:
+                A, g, _ = _point_to_plane_system(Xr, n, d, w, t_)
             lam = config.damping * jnp.trace(A) + 1e-12
-            xi = -jnp.linalg.solve(A + lam * jnp.eye(nx, dtype=dtype), g)
+            A = A + lam * jnp.eye(nx, dtype=dtype)
+            xi = -jnp.linalg.solve(A, g)
+            if remap:  # the plain step unless some direction is degenerate (then solution remapping)
+                P = _remap_metric(T_[:3, 3], config.remap_lever, D)
+                xi_r, n_deg = _remapped_step(A, g, A_s, D, P, config.degeneracy_threshold)
+                xi = jnp.where(n_deg > 0, xi_r, xi)
             xi = jnp.where(jnp.all(jnp.isfinite(xi)), xi, 0.0)
             ls_new = ls + xi[6] if config.estimate_scale else ls
             return se3_exp(xi[:6]) @ T_, ls_new
 
         T, log_s = jax.lax.fori_loop(0, iters, step, (T, log_s))
         if level == len(config.strides) - 1:
-            Xr, _, n, d, dist, ok = corr(T, log_s)
+            Xr, Y, n, d, dist, ok = corr(T, log_s)
             r = jnp.abs(_dot3(n, d)) if config.metric == "point_to_plane" else dist
             inl = ok & (r <= c)
-            A, _, _ = _point_to_plane_system(Xr, n, d, jnp.where(ok, 1.0, 0.0))
+            t_ = T[:3, 3] if config.estimate_scale else None
+            A, _, _, A_s, D = _point_to_plane_system(Xr, n, d, jnp.where(ok, 1.0, 0.0), t_, **surface(T, Xr, Y))
+            A = A[:6, :6]
             num_inl = jnp.sum(inl)
             num_valid = jnp.sum(live_valid)
             out = dict(
@@ -415,6 +616,7 @@ def icp(depth, K, reference: IcpReference, T_world_cam_init, *, config: IcpConfi
                 ratio=num_inl / jnp.maximum(num_valid, 1),
                 rmse=jnp.sqrt(jnp.sum(jnp.where(inl, r * r, 0.0)) / jnp.maximum(num_inl, 1)),
                 A=A,
+                eig=_normalized_eigenvalues(A_s, D),
                 depth_scale=jnp.sum(jnp.where(ok, Xr[2], 0.0)) / jnp.maximum(jnp.sum(ok), 1),
             )
 
@@ -425,6 +627,9 @@ def icp(depth, K, reference: IcpReference, T_world_cam_init, *, config: IcpConfi
     s = jnp.concatenate([jnp.ones(3, dtype), jnp.full(3, 1.0, dtype) / jnp.maximum(out["depth_scale"], 1e-6)])
     eig = jnp.linalg.eigvalsh(out["A"] * s[:, None] * s[None, :])
     cond = eig[0] / jnp.maximum(eig[-1], 1e-30)
+    n_deg = jnp.sum(out["eig"] < config.degeneracy_threshold).astype(jnp.int32)
+    # with the remapping, degenerate directions keep the initial guess instead of failing the view
+    degenerate = (n_deg > config.max_degenerate_dims) if remap else (cond < config.min_condition)
     T = _rigidify(T)
     T_world_cam = _rigidify(T_world_ref @ T)
     T_cam0_cam = invert_pose(T_world_cam_init) @ T_world_cam
@@ -434,13 +639,14 @@ def icp(depth, K, reference: IcpReference, T_world_cam_init, *, config: IcpConfi
     code = first_failure(
         ((out["num_valid"] == 0) | no_ref, RegistrationCode.NO_VALID_DEPTH),
         (out["num_corr"] < config.min_correspondences, RegistrationCode.TOO_FEW_POINTS),
-        (~finite | (cond < config.min_condition), RegistrationCode.DEGENERATE),
+        (~finite | degenerate, RegistrationCode.DEGENERATE),
         (out["ratio"] < config.min_inlier_ratio, RegistrationCode.LOW_INLIER_RATIO),
         (out["rmse"] > config.max_rmse, RegistrationCode.HIGH_RESIDUAL),
         ((rot_jump > config.max_rotation_jump) | (trans_jump > config.max_translation_jump)
          | (jnp.abs(log_s) > config.max_scale_jump), RegistrationCode.POSE_JUMP),
     )
-    return IcpResult(T_world_cam, T, code, out["ratio"], out["rmse"], out["num_corr"], out["A"], jnp.exp(log_s))
+    return IcpResult(T_world_cam, T, code, out["ratio"], out["rmse"], out["num_corr"], out["A"], jnp.exp(log_s),
+                     n_deg, jnp.clip(out["eig"][0], 0.0, 1.0))
 
 
 @functools.partial(jax.jit, static_argnames=("config",))

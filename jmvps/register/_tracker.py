@@ -55,6 +55,10 @@ class ViewRegistration(NamedTuple):
         features: the :class:`FeatureResult` when features were tried, else None.
         scale: scale of the live depth found with ``IcpConfig.estimate_scale`` (1 otherwise, and
             when ``code != SUCCESS``); the registered surface is ``scale * depth``.
+        degenerate_dims: degenerate point-to-plane directions of the last attempt
+            (:attr:`jmvps.register.IcpResult.degenerate_dims`: 3 on a sphere or a plane); the
+            pose keeps the initial guess (odometry) along them.
+        min_eigenvalue: smallest normalised eigenvalue of the last attempt, in ``[0, 1]``.
     """
 
     T_world_cam: np.ndarray
@@ -66,6 +70,8 @@ class ViewRegistration(NamedTuple):
     information: np.ndarray
     features: Optional[FeatureResult]
     scale: float = 1.0
+    degenerate_dims: int = 0
+    min_eigenvalue: float = 1.0
 
 
 def predict_pose(T_world_prev, T_world_prev_nominal=None, T_world_cur_nominal=None):
@@ -154,4 +160,6 @@ def register_view(
         np.asarray(res.information, np.float64),
         feat,
         float(res.scale) if ok else 1.0,
+        int(res.degenerate_dims),
+        float(res.min_eigenvalue),
     )

@@ -149,10 +149,16 @@ def test_nan_and_empty_depth_give_codes_not_nan(scene):
 
 
 def test_planar_scene_is_degenerate():
-    # A fronto-parallel plane leaves in-plane translation and rotation about z unobservable.
+    # A fronto-parallel plane leaves in-plane translation and rotation about z unobservable:
+    # with the solution remapping (default) they are counted and kept at the initial guess; with
+    # it off (degeneracy_threshold=0) the ill-conditioned view fails.
     depth = np.full((H, W), 0.1, np.float32)
     T = np.eye(4, dtype=np.float32)
     res = _track(depth, K.astype(np.float32), make_reference(depth, K, T), T, config=CFG)
+    assert int(res.code) == RegistrationCode.SUCCESS and int(res.degenerate_dims) == 3
+    np.testing.assert_allclose(np.asarray(res.T_world_cam), T, atol=1e-6)
+    plain = IcpConfig(**{**CFG.__dict__, "degeneracy_threshold": 0.0})
+    res = _track(depth, K.astype(np.float32), make_reference(depth, K, T), T, config=plain)
     assert int(res.code) == RegistrationCode.DEGENERATE
     np.testing.assert_array_equal(np.asarray(res.T_world_cam), T)
 
