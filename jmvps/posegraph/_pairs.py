@@ -36,6 +36,14 @@ class PairConfig:
             translation sigma of ``"isotropic"`` (rotation sigma = ``sigma / 0.1 m``).
         max_information_points: ``"icp"`` information is scaled down as if from at most this many
             points (registration errors are correlated; keeps edges from being over-confident).
+        max_degenerate_dims: pairs whose registration has more degenerate directions
+            (:attr:`jmvps.register.IcpResult.degenerate_dims`) are dropped like failed ones
+            (code ``DEGENERATE``). The graph has no prior: along an edge's unconstrained
+            directions it moves the poses to absorb sub-millimetre inconsistencies of the
+            constrained ones (rotating about slightly different centres). Measured on a 6-view
+            64-px sphere capture with degeneracy-aware ICP: the incremental graph rotated views
+            by up to 7 deg, the global graph by 2.7-3.7 deg (a pose prior at 10x the odometry
+            precision still 0.7-1.7 deg); dropping the pairs leaves the tracked poses.
     """
 
     neighbours: int = 2
@@ -45,6 +53,7 @@ class PairConfig:
     information: Literal["icp", "isotropic"] = "icp"
     sigma: float = 1e-4
     max_information_points: int = 1000
+    max_degenerate_dims: int = 0
 
 
 def select_pairs(T_world_cam, *, config: PairConfig = PairConfig()) -> np.ndarray:
@@ -76,7 +85,8 @@ def select_pairs(T_world_cam, *, config: PairConfig = PairConfig()) -> np.ndarra
 def pairwise_constraints(depths, K, T_world_cam, pairs, *, normals=None, config: PairConfig = PairConfig()):
     """Registers each pair ``(i, j)`` (view ``j`` to view ``i``) into pose-graph edges.
 
-    Failed registrations (non-zero :class:`jmvps.register.RegistrationCode`) are dropped.
+    Failed registrations (non-zero :class:`jmvps.register.RegistrationCode`) and degenerate ones
+    (``PairConfig.max_degenerate_dims``) are dropped.
 
     Args:
         depths: ``(N, H, W)`` per-view depth maps (metres).
@@ -97,6 +107,8 @@ def pairwise_constraints(depths, K, T_world_cam, pairs, *, normals=None, config:
         ref = make_reference(depths[i], K32, T[i].astype(np.float32), None if normals is None else np.asarray(normals[i], np.float32))
         res = track(depths[j], K32, ref, T[j].astype(np.float32), config=config.icp)
         code = int(res.code)
+        if code == int(RegistrationCode.SUCCESS) and int(res.degenerate_dims) > config.max_degenerate_dims:
+            code = int(RegistrationCode.DEGENERATE)
         codes.append(code)
         if code != int(RegistrationCode.SUCCESS):
             continue
