@@ -101,6 +101,17 @@ class PipelineConfig:
             only, 0.54 after the pose graph, 0.66 after 3 rounds; 0.81 after the report's rigid
             trajectory alignment). View 0 stays fixed.
         seed: PRNG seed (MC dropout); same inputs and seed give the same mesh.
+        lost_views: a view whose registration failed (ICP and the feature fallback): ``"skip"``
+            (not fused) or ``"odometry"`` (fused at the odometry prediction when the robot's
+            nominal poses are known, its code still reported; the end-of-capture correction can
+            move it). Skipping starves the model: every later view overlaps the model less
+            until tracking is lost for good (measured, table1 of evaluate/eval_tables.py).
+        engine: how :class:`Session` runs the per-view stages: ``"step"`` (the one jitted
+            :func:`jmvps.pipeline.step`, then on the host only the feature fallback of a view
+            ICP rejected and the drift correction; needs the default per-view path and known LED
+            positions), ``"stages"`` (each stage a separate jitted call with host glue: every
+            ablation, and a per-stage timing breakdown, paper Fig. 5a) or ``"auto"`` (``"step"``
+            where it applies, else ``"stages"``). Both give the same result up to float32 rounding.
     """
 
     lights: Literal["lcnet", "lcnet_single", "ground_truth"] = "lcnet"
@@ -126,8 +137,14 @@ class PipelineConfig:
     drift: Literal["none", "incremental", "global", "incremental+global"] = "incremental"
     model_rounds: int = 3
     seed: int = 0
+    lost_views: Literal["skip", "odometry"] = "skip"
+    engine: Literal["auto", "step", "stages"] = "auto"
 
     def __post_init__(self):
+        if self.lost_views not in ("skip", "odometry"):
+            raise ValueError(f"PipelineConfig.lost_views must be 'skip' or 'odometry', got {self.lost_views!r}")
+        if self.engine not in ("auto", "step", "stages"):
+            raise ValueError(f"PipelineConfig.engine must be 'auto', 'step' or 'stages', got {self.engine!r}")
         drifts = ("none", "incremental", "global", "incremental+global")
         if self.drift not in drifts:
             raise ValueError(f"PipelineConfig.drift must be one of {drifts}, got {self.drift!r}")

@@ -10,7 +10,9 @@ import numpy as np
 
 __all__ = ["write_outputs", "evaluate_mesh"]
 
-STAGES = ("lights", "normals", "depth_prior", "refine", "register", "fusion", "drift")
+#: per-view stages of the "stages" engine, then those of the "step" engine (the one jitted step,
+#: the host feature fallback of a view ICP rejected); "drift" is common to both
+STAGES = ("lights", "normals", "depth_prior", "refine", "register", "fusion", "step", "features", "drift")
 
 
 def _png(path, img8):
@@ -78,14 +80,14 @@ def write_outputs(out: Path, session, mesh, gt, gt_by_name, skipped, *, wall_tim
 
     report: dict = dict(
         num_views=len(results), num_fused=sum(r.fused for r in results),
-        failed_views=[dict(name=r.name, code=r.code) for r in results if not r.fused],
+        failed_views=[dict(name=r.name, code=r.code, fused=r.fused) for r in results if r.code != 0],
         skipped_views=[dict(name=n, message=m) for n, m in skipped],
         config=session.config.to_dict(), wall_time_s=wall_time, mesh_extraction_s=mesh_time,
         mesh=dict(vertices=int(len(mesh.vertices)), faces=int(len(mesh.faces))),
     )
     # timing breakdown per stage (paper Fig. 5a): median over the views after the first
     # (the first includes compilation)
-    tim = {s: [r.timings.get(s, 0.0) for r in results] for s in STAGES}
+    tim = {s: [r.timings.get(s, 0.0) for r in results] for s in STAGES if any(s in r.timings for r in results)}
     later = slice(1, None) if len(results) > 1 else slice(None)
     report["timing_per_view_s"] = {s: dict(first=float(v[0]) if v else 0.0, median=float(np.median(v[later])) if v else 0.0)
                                    for s, v in tim.items()}
@@ -162,7 +164,12 @@ def _markdown(r: dict) -> str:
     lines = ["# jmvps reconstruction report", ""]
     lines.append(f"- views: {r['num_views']} ({r['num_fused']} fused)")
     if r["failed_views"]:
-        lines.append(f"- not fused (registration failed): {', '.join(v['name'] + ' (code ' + str(v['code']) + ')' for v in r['failed_views'])}")
+        lost = [v for v in r["failed_views"] if not v.get("fused")]
+        odo = [v for v in r["failed_views"] if v.get("fused")]
+        if lost:
+            lines.append(f"- not fused (registration failed): {', '.join(v['name'] + ' (code ' + str(v['code']) + ')' for v in lost)}")
+        if odo:
+            lines.append(f"- registration failed, fused at the odometry pose: {', '.join(v['name'] + ' (code ' + str(v['code']) + ')' for v in odo)}")
     if r["skipped_views"]:
         lines.append(f"- skipped (unreadable): {', '.join(v['name'] for v in r['skipped_views'])}")
     lines.append(f"- wall time: {r['wall_time_s']:.1f} s (mesh extraction {r['mesh_extraction_s']:.2f} s)")

@@ -53,6 +53,7 @@ from ._compiles import CompileCounter
 from ._config import PipelineConfig
 from ..normals._least_squares import solve_sym3
 from ._models import Models
+from . import _step
 
 __all__ = ["ViewResult", "Session", "InvalidViewError"]
 
@@ -137,6 +138,12 @@ class Session:
         self._prev: Optional[dict] = None  # last fused view: image, depth, mask, pose, nominal
         self._edges = None
         self._key = jax.random.PRNGKey(config.seed)
+        self._step_params = None  # engine "step": StepParams, and the step's state
+        self._step_state = None
+        if config.engine == "step":
+            why = _step.unsupported_settings(config) + ([] if self.led_positions is not None else ["unknown LED positions"])
+            if why:
+                raise ValueError("PipelineConfig.engine='step' does not run: " + ", ".join(why) + " (use engine='auto' or 'stages')")
         if self.checkpoint_dir is not None:
             (self.checkpoint_dir / "views").mkdir(parents=True, exist_ok=True)
 
@@ -148,15 +155,22 @@ class Session:
         ``compile_s`` (their seconds): from the third view on (the first two compile the
         first-view and the tracking paths) both are 0 when the shapes stay the same."""
         with CompileCounter() as cc:
-            res = self._process(view, gt)
+            res = self._process_step(view, gt) if self.uses_step else self._process(view, gt)
         res.timings["compiles"] = float(cc.count)
         res.timings["compile_s"] = cc.seconds
         self._checkpoint(res)
         return res
 
-    def _process(self, view: CaptureView, gt: Optional[ViewGroundTruth]) -> ViewResult:
+    @property
+    def uses_step(self) -> bool:
+        """Whether the views run through the one jitted :func:`jmvps.pipeline.step`
+        (``PipelineConfig.engine``)."""
         cfg = self.config
-        t = len(self.results)
+        if cfg.engine == "stages":
+            return False
+        return cfg.engine == "step" or (not _step.unsupported_settings(cfg) and self.led_positions is not None)
+
+    def _validated(self, view: CaptureView):
         images = np.asarray(view.images, np.float32)
         mask = np.asarray(view.mask, bool)
         if images.ndim != 3 or images.shape[1:] != self.image_size:
@@ -165,6 +179,112 @@ class Session:
             raise InvalidViewError(f"view {view.name}: mask must be {self.image_size}, got {mask.shape}")
         if not mask.any():
             raise InvalidViewError(f"view {view.name}: the mask is empty")
+        if self.uses_step and len(images) != len(self.led_positions):
+            raise InvalidViewError(f"view {view.name}: {len(images)} images for a rig of {len(self.led_positions)} LEDs")
+        return images, mask
+
+    def _process_step(self, view: CaptureView, gt: Optional[ViewGroundTruth]) -> ViewResult:
+        """The view through :func:`jmvps.pipeline.step`; then, on the host, the feature fallback
+        when ICP rejected it (as :func:`jmvps.register.register_view`) and the drift correction."""
+        cfg = self.config
+        t = len(self.results)
+        images, mask = self._validated(view)
+        timings: dict[str, float] = {}
+        t0 = time.perf_counter()
+        if self._step_params is None:
+            self._step_params = _step.step_params(self.K, self.image_size, self.led_positions, config=cfg, models=self.models)
+        if self._step_state is None:
+            self._step_state = self._state_for_step()
+        state, out = _step.step(self._step_params, self._step_state, _step.StepView.from_view(view))
+        out = jax.tree_util.tree_map(np.asarray, out)
+        self._step_state = state
+        timings["step"] = time.perf_counter() - t0
+        median = np.median(images, axis=0)
+        T, code, refined = np.asarray(out.T_world_cam, np.float64), int(out.code), np.asarray(out.depth, np.float32)
+        if self._prev is None:
+            source = "nominal" if view.T_world_cam_nominal is not None else "identity"
+        else:
+            source = "odometry" if (view.T_world_cam_nominal is not None and self._prev["nominal"] is not None) else "previous"
+        inl, rmse = float(out.inlier_ratio), float(out.rmse)
+        near = normals_mod.NearLights(jnp.asarray(self.led_positions, jnp.float32), jnp.asarray(out.led_intensities),
+                                      float(cfg.led_mu), jnp.asarray(refined), jnp.asarray(self.K), float(cfg.standoff))
+        if (code != _SUCCESS and not bool(out.fused) and self._prev is not None and cfg.tracker.use_features
+                and self._prev.get("image") is not None):
+            t0 = time.perf_counter()
+            prev = self._prev
+            feat = register.feature_registration(median, refined, prev["image"], prev["depth"], self.K, mask_src=mask,
+                                                 mask_dst=prev["mask"], config=cfg.tracker.features)
+            if feat.code == _SUCCESS:
+                T_pred = np.asarray(out.T_pred, np.float32)
+                md, mn = _block(tsdf.render(state.volume, self.K, T_pred, self.image_size))
+                ref = self._model_reference(np.asarray(md), mn, T_pred)
+                T_feat = np.asarray(prev["T_world_cam"], np.float64) @ feat.T_dst_src
+                res = register.track(refined, self.K, ref, T_feat.astype(np.float32), config=cfg.tracker.icp,
+                                     normals=np.asarray(out.normals, np.float32))
+                if int(res.code) == _SUCCESS:
+                    code, source = _SUCCESS, "features"
+                    T = np.asarray(res.T_world_cam, np.float64)
+                    refined = (float(res.scale) * refined).astype(np.float32)
+                    inl, rmse = float(res.inlier_ratio), float(res.rmse)
+                    volume = self._integrate(state.volume, refined, mask, T, out.normals)
+                    albedo = _albedo_map(images, near._replace(depth=jnp.asarray(refined)), out.normals, mask) \
+                        if cfg.photometric_scale else np.asarray(state.prev_albedo)
+                    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+                    nominal = view.T_world_cam_nominal
+                    self._step_state = state.replace(
+                        volume=volume, num_fused=state.num_fused + 1, prev_T=f32(T),
+                        prev_nominal=f32(np.eye(4) if nominal is None else nominal), prev_has_nominal=jnp.asarray(nominal is not None),
+                        prev_depth=f32(refined), prev_albedo=f32(albedo), prev_mask=jnp.asarray(mask))
+            timings["features"] = time.perf_counter() - t0
+        fused = code == _SUCCESS or bool(out.fused)
+        if fused and code != _SUCCESS:
+            source = "odometry-only"
+        self.volume = self._step_state.volume
+        self.pool = self._step_state.pool
+        self._log_e.append(np.asarray(out.log_e, np.float64))
+        self._e_logmean = float(self._step_state.e_logmean)
+        if fused:
+            self.integration_poses.append(T.copy())
+            self._prev = dict(image=median, depth=refined, mask=mask, T_world_cam=T, nominal=view.T_world_cam_nominal,
+                              albedo=np.asarray(self._step_state.prev_albedo), index=t)
+        res = ViewResult(view.name, t, T, code, source, fused, refined, np.asarray(out.prior_depth, np.float32),
+                         np.asarray(out.normals, np.float32), np.asarray(out.confidence, np.float32),
+                         np.asarray(out.light_directions, np.float32), np.asarray(out.light_intensities, np.float32),
+                         inl, rmse, timings)
+        self.results.append(res)
+        t0 = time.perf_counter()
+        if fused and cfg.drift in ("incremental", "incremental+global") and t > 0 and cfg.poses == "estimate":
+            self._incremental_drift()
+            self._step_state = self._step_state.replace(prev_T=jnp.asarray(self._prev["T_world_cam"], jnp.float32))
+        timings["drift"] = time.perf_counter() - t0
+        return self.results[-1]
+
+    def _state_for_step(self) -> "_step.StepState":
+        """The step's state from this session's (a fresh one, or one restored by :meth:`resume`)."""
+        st = _step.init_state(self._step_params)
+        f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+        cap = st.log_e.shape[0]
+        log_e = np.zeros(st.log_e.shape, np.float32)
+        for i, le in enumerate(self._log_e):
+            log_e[i % cap] = le
+        kw = dict(index=jnp.asarray(len(self.results), jnp.int32), num_fused=jnp.asarray(sum(r.fused for r in self.results), jnp.int32),
+                  log_e=f32(log_e), e_logmean=f32(0.0 if self._e_logmean is None else self._e_logmean))
+        if self.volume is not None:
+            kw["volume"] = self.volume
+        if self.pool is not None:
+            kw["pool"] = self.pool
+        if self._prev is not None:
+            p = self._prev
+            kw.update(prev_T=f32(p["T_world_cam"]), prev_nominal=f32(np.eye(4) if p["nominal"] is None else p["nominal"]),
+                      prev_has_nominal=jnp.asarray(p["nominal"] is not None), prev_depth=f32(p["depth"]),
+                      prev_albedo=f32(np.zeros(self.image_size) if p.get("albedo") is None else p["albedo"]),
+                      prev_mask=jnp.asarray(p["mask"], bool))
+        return st.replace(**kw)
+
+    def _process(self, view: CaptureView, gt: Optional[ViewGroundTruth]) -> ViewResult:
+        cfg = self.config
+        t = len(self.results)
+        images, mask = self._validated(view)
         timings: dict[str, float] = {}
 
         # 1. lights
@@ -263,9 +383,12 @@ class Session:
                 timings["photometric_scale"] = time.perf_counter() - t1
         timings["register"] = time.perf_counter() - t0
 
-        # 6. fusion
+        # 6. fusion (a lost view at the odometry prediction, with lost_views="odometry")
         t0 = time.perf_counter()
         fused = code == _SUCCESS
+        if (not fused and cfg.lost_views == "odometry" and self._prev is not None and self._prev["nominal"] is not None
+                and view.T_world_cam_nominal is not None):
+            fused, source, T = True, "odometry-only", np.asarray(T_pred, np.float64)
         if fused:
             if self.volume is None:
                 self.volume = self._init_volume(refined, mask, T)
@@ -510,7 +633,7 @@ class Session:
         fused = [r for r in self.results if r.fused]
         if len(fused) > 2 and self.config.poses == "estimate":
             T = np.stack([r.T_world_cam for r in self.results])
-            codes = np.asarray([r.code for r in self.results])
+            codes = np.asarray([0 if r.fused else r.code for r in self.results])  # odometry-fused views take part
             depths = np.stack([r.depth for r in self.results])
             normals = np.stack([r.normals for r in self.results])
             cfg = posegraph.SequenceConfig(tracker=self.config.tracker)

@@ -1,0 +1,141 @@
+"""``jmvps.step``: the per-view pipeline as one jitted function, against the Session's per-view path.
+
+A tiny capture (64 x 64 px, 4 stops, a 64^3 volume, S = 2 MC samples) with the shipped networks;
+the Session runs the same stages as separate jitted calls with host glue, so both must give the
+same poses, depths and codes up to float32 rounding differences of the two programs.
+"""
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+import jmvps
+from jmvps import pipeline, sim
+from jmvps.geometry import rotation_angle
+
+CONFIG = pipeline.PipelineConfig(tsdf_resolution=64, num_samples=2, drift="none")
+
+
+@pytest.fixture(scope="module")
+def capture():
+    cfg = dataclasses.replace(sim.SimConfig(), num_stops=4, image_size=(64, 64), fx=62.0, fy=60.0, cx=31.7, cy=32.4)
+    mesh = sim.make_object("sculpture", seed=0)
+    return sim.simulate_capture(mesh, cfg, seed=0)
+
+
+@pytest.fixture(scope="module")
+def models():
+    return pipeline.load_models(CONFIG)
+
+
+@pytest.fixture(scope="module")
+def stepped(capture, models):
+    cap, _ = capture
+    params = pipeline.step_params(cap.K, cap.image_size, cap.led_positions, config=CONFIG, models=models)
+    state = pipeline.init_state(params)
+    outs, compiles = [], []
+    for v in cap.views:
+        with pipeline.CompileCounter() as cc:
+            state, out = jmvps.step(params, state, pipeline.StepView.from_view(v))
+            out = jax.tree_util.tree_map(np.asarray, out)
+        outs.append(out)
+        compiles.append(cc.count)
+    return params, state, outs, compiles
+
+
+def test_step_compiles_once(stepped):
+    _, _, _, compiles = stepped
+    assert compiles[0] > 0
+    assert compiles[1:] == [0] * (len(compiles) - 1), compiles
+
+
+def test_step_matches_session(capture, models, stepped):
+    # (accuracy against the ground truth is measured at full size by benchmarks/ and evaluate/:
+    # on this 64-px capture sim(3) ICP leaves 1-3 deg, worse than the odometry it starts from)
+    cap, gt = capture
+    _, state, outs, _ = stepped
+    stages = dataclasses.replace(CONFIG, engine="stages")
+    session = pipeline.Session(cap.K, cap.image_size, stages, models, led_positions=cap.led_positions)
+    assert not session.uses_step
+    for v, g in zip(cap.views, gt.views):
+        session.process(v, g)
+    for r, o in zip(session.results, outs):
+        assert int(o.code) == r.code
+        assert bool(o.fused) == r.fused
+        dR = np.degrees(float(rotation_angle(np.asarray(o.T_world_cam[:3, :3] @ r.T_world_cam[:3, :3].T, np.float32))))
+        dt = np.linalg.norm(o.T_world_cam[:3, 3] - r.T_world_cam[:3, 3])
+        m = r.depth > 0
+        assert np.array_equal(o.depth > 0, m)
+        rel = np.median(np.abs(o.depth[m] - r.depth[m]) / r.depth[m])
+        # float32 rounding differs between the one program and the separate ones, and ICP and
+        # the fusion amplify it from view to view (measured: 0.004 / 0.03 / 0.04 deg, 0.007 /
+        # 0.05 / 0.06 mm, depth 3e-5 / 4e-4 / 3e-4 for views 1-3); a logic difference (a pass,
+        # the pooling, a scale) moves the depth by percent and the pose by tenths of a degree
+        assert dR < 0.1 and dt < 2e-4 and rel < 2e-3, (r.index, dR, dt, rel)
+        np.testing.assert_allclose(o.light_directions, r.light_directions, atol=1e-5)
+        np.testing.assert_allclose(o.light_intensities, r.light_intensities, rtol=1e-5)
+    assert int(state.num_fused) == sum(r.fused for r in session.results) == len(outs)
+
+
+def test_step_bad_input(capture, stepped):
+    cap, _ = capture
+    params, _, _, _ = stepped
+    state = pipeline.init_state(params)
+    v = pipeline.StepView.from_view(cap.views[0])
+    with pytest.raises(ValueError, match=r"\(8, 64, 64\)"):
+        pipeline.step(params, state, v._replace(images=v.images[:, :32]))
+    with pytest.raises(ValueError, match="mask"):
+        pipeline.step(params, state, v._replace(mask=v.mask[:10]))
+    with pytest.raises(ValueError, match="LED positions"):
+        pipeline.step_params(cap.K, cap.image_size, None, config=CONFIG)
+    with pytest.raises(ValueError, match="ground_truth"):
+        pipeline.step_params(cap.K, cap.image_size, cap.led_positions, config=dataclasses.replace(CONFIG, lights="ground_truth"))
+
+
+def test_session_on_the_step_and_resume(capture, models, stepped, tmp_path):
+    """``Session`` with ``engine="step"`` runs the same program (no new compilation of the step:
+    same static settings) and gives the step's poses exactly; killed after two views and
+    resumed from its checkpoint it ends with the same poses and volume as the uninterrupted run
+    (to float32 rounding)."""
+    cap, gt = capture
+    _, state, outs, _ = stepped
+    cfg = dataclasses.replace(CONFIG, engine="step")
+    a = pipeline.Session(cap.K, cap.image_size, cfg, models, checkpoint_dir=tmp_path / "a", led_positions=cap.led_positions)
+    assert a.uses_step
+    for v in cap.views:
+        a.process(v)
+    for r, o in zip(a.results, outs):
+        assert r.source in ("nominal", "odometry")
+        np.testing.assert_array_equal(r.T_world_cam, np.asarray(o.T_world_cam, np.float64))
+        np.testing.assert_array_equal(r.depth, o.depth)
+    b = pipeline.Session(cap.K, cap.image_size, cfg, models, checkpoint_dir=tmp_path / "b", led_positions=cap.led_positions)
+    for v in cap.views[:2]:
+        b.process(v)
+    del b  # "killed"
+    c = pipeline.Session.resume(tmp_path / "b", cap.K, cap.image_size, cfg, models, views=cap.views,
+                                led_positions=cap.led_positions)
+    assert len(c.results) == 2
+    for v in cap.views[2:]:
+        c.process(v)
+    # the resumed session re-integrates the stored depths with the stand-alone jitted integration,
+    # which rounds differently from the same update inside the step's program (measured: poses
+    # differ by 2e-6 after the resume); the "stages" engine resumes bit for bit
+    # (tests/pipeline/test_pipeline_session.py)
+    for r, q in zip(a.results, c.results):
+        assert q.fused == r.fused and q.code == r.code
+        np.testing.assert_allclose(q.T_world_cam, r.T_world_cam, atol=2e-5)
+    # the same rounding moves a few voxels at depth discontinuities to a neighbouring pixel's depth
+    # (measured: 8 of 262144 voxels differ by more than 1e-3)
+    d = np.abs(np.asarray(c.volume.tsdf) - np.asarray(a.volume.tsdf))
+    assert np.mean(d > 1e-3) < 1e-4, np.mean(d > 1e-3)
+
+
+def test_engine_choice(capture, models):
+    cap, _ = capture
+    stages = dataclasses.replace(CONFIG, lights="ground_truth")
+    assert not pipeline.Session(cap.K, cap.image_size, stages, models, led_positions=cap.led_positions).uses_step
+    assert not pipeline.Session(cap.K, cap.image_size, CONFIG, models).uses_step  # LED positions unknown
+    with pytest.raises(ValueError, match="ground_truth"):
+        pipeline.Session(cap.K, cap.image_size, dataclasses.replace(stages, engine="step"), models, led_positions=cap.led_positions)
