@@ -9,8 +9,12 @@ compiles), the second (first registration, compiles the tracking path) and the m
 of the later views, the XLA compilations per view (:class:`jmvps.pipeline.CompileCounter`), and the
 process CPU time per view; with the load average before and after (the CPU may be shared).
 
+With ``--mode step`` (or ``both``, side by side on the same capture) it times the single
+jitted per-view function :func:`jmvps.step` instead (one program: compiles on the first view
+only; no feature fallback and no drift correction inside, see :mod:`jmvps.pipeline._step`).
+
 Usage:
-    python benchmarks/bench_pipeline.py [--views 8] [--capture DIR] [--finish]
+    python benchmarks/bench_pipeline.py [--views 8] [--capture DIR] [--finish] [--mode session|step|both]
 
 Writes ``benchmarks/results/bench_pipeline.json``.
 """
@@ -36,6 +40,8 @@ def main(argv=None) -> int:
     ap.add_argument("--views", type=int, default=8, help="stops to process (default 8)")
     ap.add_argument("--capture", default=None, help="capture folder (default: simulate the built-in object)")
     ap.add_argument("--finish", action="store_true", help="also time the end-of-capture correction and the mesh")
+    ap.add_argument("--mode", choices=("session", "step", "both"), default="session",
+                    help="time the Session (stage breakdown), the jitted jmvps.step, or both")
     ap.add_argument("--out", default=str(OUT))
     args = ap.parse_args(argv)
 
@@ -51,8 +57,13 @@ def main(argv=None) -> int:
     views = list(cap.views)[: args.views]
     gts = [None] * len(views) if gt is None else list(gt.views)[: args.views]
     config = pipeline.PipelineConfig()
-    t_start = time.perf_counter()
     models = pipeline.load_models(config)
+    step_out = _bench_step(cap, views, config, models) if args.mode in ("step", "both") else None
+    if args.mode == "step":
+        _write(args.out, dict(step=step_out, load_before=load0, load_after=os.getloadavg(), cpus=os.cpu_count(),
+                              image_size=list(cap.image_size), config=config.to_dict()))
+        return 0
+    t_start = time.perf_counter()
     session = pipeline.Session(cap.K, cap.image_size, config, models, led_positions=cap.led_positions)
     rows = []
     for v, g in zip(views, gts):
@@ -91,12 +102,48 @@ def main(argv=None) -> int:
           f"loading): {total_s:.1f} s; load average {load0[0]:.2f} -> {load1[0]:.2f} on {os.cpu_count()} CPUs")
     out = dict(views=rows, summary=summary, cpu_median_later_s=cpu_later, finish_s=finish_s, total_s=total_s,
                load_before=load0, load_after=load1, cpus=os.cpu_count(), machine=platform.processor() or platform.machine(),
-               image_size=list(cap.image_size), config=config.to_dict())
-    path = pathlib.Path(args.out)
+               image_size=list(cap.image_size), config=config.to_dict(), step=step_out)
+    _write(args.out, out)
+    return 0
+
+
+def _write(path, out):
+    path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(out, indent=1))
     print(f"wrote {path}")
-    return 0
+
+
+def _bench_step(cap, views, config, models):
+    """Per-view wall time of ``jmvps.step`` (the first view compiles the one program)."""
+    import jax
+
+    import jmvps
+    from jmvps import pipeline
+
+    t_start = time.perf_counter()
+    params = pipeline.step_params(cap.K, cap.image_size, cap.led_positions, config=config, models=models)
+    state = pipeline.init_state(params)
+    rows = []
+    for v in views:
+        t0, c0 = time.perf_counter(), time.process_time()
+        with pipeline.CompileCounter() as cc:
+            state, out = jmvps.step(params, state, pipeline.StepView.from_view(v))
+            jax.block_until_ready(out)
+        rows.append(dict(view=v.name, wall_s=time.perf_counter() - t0, cpu_s=time.process_time() - c0, code=int(out.code),
+                         compiles=cc.count, compile_s=cc.seconds))
+        print(f"step view {v.name}: {rows[-1]['wall_s']:.3f} s (cpu {rows[-1]['cpu_s']:.2f} s), "
+              f"{cc.count} compilations ({cc.seconds:.1f} s), code {int(out.code)}", flush=True)
+    total = time.perf_counter() - t_start
+    later = rows[1:] or rows
+    res = dict(views=rows, median_later_s=float(np.median([r["wall_s"] for r in later])),
+               min_later_s=float(np.min([r["wall_s"] for r in later])),
+               cpu_median_later_s=float(np.median([r["cpu_s"] for r in later])), first_s=rows[0]["wall_s"], total_s=total,
+               fused=int(sum(r["code"] == 0 for r in rows)))
+    print(f"jmvps.step: first view {res['first_s']:.1f} s (compiles), later views median {res['median_later_s']:.3f} s "
+          f"(min {res['min_later_s']:.3f}, CPU {res['cpu_median_later_s']:.2f}), {len(rows)} views in {total:.1f} s, "
+          f"{res['fused']} fused\n", flush=True)
+    return res
 
 
 if __name__ == "__main__":
