@@ -146,9 +146,15 @@ def _save(name, rows, args):
                                 text=True, check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         commit = None
+    for r in rows:
+        r.setdefault("commit", commit)
+    path = TABLES / f"{name}.json"
+    if args.objects and path.is_file():  # a run for some objects keeps the other objects' rows
+        done = {r["object"] for r in rows}
+        rows = [r for r in json.loads(path.read_text())["rows"] if r["object"] not in done] + rows
     settings = dict(commit=commit, views=args.views, size=args.size, resolution=args.resolution, samples=args.samples, seed=args.seed,
                     quick=args.quick, command="python evaluate/eval_tables.py " + " ".join(shlex.quote(a) for a in sys.argv[1:]))
-    (TABLES / f"{name}.json").write_text(json.dumps(dict(settings=settings, rows=rows), indent=1))
+    path.write_text(json.dumps(dict(settings=settings, rows=rows), indent=1))
     print(f"wrote {TABLES / (name + '.json')}")
 
 
@@ -206,8 +212,9 @@ def _table(headers, rows):
 def _section(title, data, body):
     s = data["settings"]
     note = " **(quick settings: machinery check, not the paper's protocol)**" if s.get("quick") else ""
+    commits = sorted({r.get("commit") or s.get("commit") or "?" for r in data["rows"]})
     return [f"## {title}", "", f"`{s['command']}` — {s['views']} views, {s['size']}² px, TSDF {s['resolution']}, "
-            f"S = {s['samples']}{note}", ""] + body + [""]
+            f"S = {s['samples']}{note}; code at commit {', '.join(commits)}", ""] + body + [""]
 
 
 def write_results(args=None):
@@ -223,9 +230,10 @@ def write_results(args=None):
         by = {}
         for r in d["rows"]:
             by.setdefault(r["object"], {})[r["tag"]] = r
-        body = _table(["object", "material", "ours", "ours + IBA", "ours + MVR", "Chamfer ours + MVR (mm)"],
+        body = _table(["object", "material", "ours", "ours + IBA", "ours + MVR", "Chamfer ours + MVR (mm)", "views fused (ours / IBA)"],
                       [[o, t["ours"]["material"], _f(t.get("ours", {}).get("fscore")), _f(t.get("ours+IBA", {}).get("fscore")),
-                        _f(t.get("ours+MVR", {}).get("fscore")), _f(t.get("ours+MVR", {}).get("chamfer_mm"))] for o, t in by.items()])
+                        _f(t.get("ours+MVR", {}).get("fscore")), _f(t.get("ours+MVR", {}).get("chamfer_mm")),
+                        f"{t['ours']['fused']} / {t.get('ours+IBA', {}).get('fused', '-')} of {t['ours']['views']}"] for o, t in by.items()])
         lines += _section("Table 1 — F-score per object", d, body)
         body = _table(["object", "first view (s)", "median per view (s)", "mesh (s)", "whole run (s)", "slowest stage (median s)"],
                       [[o, _f(t["ours"]["first_view_s"], 1), _f(t["ours"]["per_view_median_s"], 2), _f(t["ours"]["mesh_s"], 1),
