@@ -32,7 +32,6 @@ the same mesh.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import os
 import time
@@ -51,7 +50,6 @@ from ..geometry import check_intrinsics
 from ..io import CaptureView, ViewGroundTruth
 from ._compiles import CompileCounter
 from ._config import PipelineConfig
-from ..normals._least_squares import solve_sym3
 from ._models import Models
 from . import _step
 
@@ -767,24 +765,11 @@ def _albedo_map(images, lights, normals, mask, *, min_shading: float = 0.2, dark
     fewer than 3 (host numpy ``(H, W)`` float32). The magnitude of ``b`` is insensitive to a
     first-harmonic error of the LED intensities (that tilts ``b``), unlike a per-LED ratio."""
     return np.asarray(_albedo_map_jit(jnp.asarray(images, jnp.float32), lights, jnp.asarray(normals, jnp.float32),
-                                      jnp.asarray(mask, bool), float(min_shading), float(dark)))
+                                      jnp.asarray(mask, bool), min_shading=float(min_shading), dark=float(dark)))
 
 
-@functools.partial(jax.jit, static_argnums=(4, 5))
-def _albedo_map_jit(images, lights, normals, mask, min_shading, dark):
-    d, gain = normals_mod.pixel_lights(lights, mask.shape)
-    shade = jnp.einsum("hwlc,hwc->hwl", d, normals)
-    obs = jnp.moveaxis(images, 0, -1)
-    ok = (shade > min_shading) & (obs >= dark * obs.max(-1, keepdims=True)) & mask[..., None]
-    w = ok.astype(jnp.float32)
-    A = gain[..., None] * d
-    M = jnp.einsum("hwl,hwli,hwlj->hwij", w, A, A)
-    r = jnp.einsum("hwl,hwli,hwl->hwi", w, A, obs)
-    good = ok.sum(-1) >= 3
-    M = jnp.where(good[..., None, None], M, jnp.eye(3))
-    b, _ = solve_sym3(M, r, ridge=1e-7)
-    rho = jnp.linalg.norm(b, axis=-1)
-    return jnp.where(good & jnp.isfinite(rho), rho, 0.0)
+#: the step's albedo map, compiled on its own for the "stages" engine
+_albedo_map_jit = jax.jit(_step.albedo_map, static_argnames=("min_shading", "dark"))
 
 
 def _num(x):

@@ -13,16 +13,12 @@ from tolerances import TOL
 
 from test_depth_align_normals import _sphere
 
-H, W = 20, 28
+from test_depth_prior import H, W  # noqa: E402
+from test_depth_prior import _scene as _scene64
 
 
 def _scene(seed=0):
-    rng = np.random.default_rng(seed)
-    v, u = np.mgrid[:H, :W]
-    z = 0.1 + 0.01 * np.sin(u / 4.0) + 0.005 * np.cos(v / 3.0) + 0.001 * rng.random((H, W))
-    mask = np.ones((H, W), bool)
-    mask[:3] = False
-    mask[10:13, 5:9] = False
+    z, mask = _scene64(seed)  # the prior tests' scene, in float32
     return z.astype(np.float32), mask
 
 
