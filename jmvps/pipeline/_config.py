@@ -105,7 +105,10 @@ class PipelineConfig:
             (not fused) or ``"odometry"`` (fused at the odometry prediction when the robot's
             nominal poses are known, its code still reported; the end-of-capture correction can
             move it). Skipping starves the model: every later view overlaps the model less
-            until tracking is lost for good (measured, table1 of evaluate/eval_tables.py).
+            until tracking is lost for good (evaluate/RESULTS.md, Table 1: 4-24 of 36 views fused
+            on the shared meshes). Fusing at the odometry does not cure that when the per-view
+            depth is poor: stanford-bunny, 128 px, 36 views: F 0.028 (11 views fused) skipping,
+            0.012 (36 fused, Chamfer 9.8 -> 20 mm) at the odometry, 0.153 with the true poses.
         engine: how :class:`Session` runs the per-view stages: ``"step"`` (the one jitted
             :func:`jmvps.pipeline.step`, then on the host only the feature fallback of a view
             ICP rejected and the drift correction; needs the default per-view path and known LED
