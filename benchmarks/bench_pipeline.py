@@ -15,6 +15,7 @@ only; no feature fallback and no drift correction inside, see :mod:`jmvps.pipeli
 
 Usage:
     python benchmarks/bench_pipeline.py [--views 8] [--capture DIR] [--finish] [--mode session|step|both]
+                                        [--engine auto|step|stages]
 
 Writes ``benchmarks/results/bench_pipeline.json``.
 """
@@ -42,6 +43,8 @@ def main(argv=None) -> int:
     ap.add_argument("--finish", action="store_true", help="also time the end-of-capture correction and the mesh")
     ap.add_argument("--mode", choices=("session", "step", "both"), default="session",
                     help="time the Session (stage breakdown), the jitted jmvps.step, or both")
+    ap.add_argument("--engine", choices=("auto", "step", "stages"), default="auto",
+                    help="PipelineConfig.engine of the Session (stages: the per-stage breakdown)")
     ap.add_argument("--out", default=str(OUT))
     args = ap.parse_args(argv)
 
@@ -56,7 +59,7 @@ def main(argv=None) -> int:
         cap, gt = io.read_capture(args.capture), io.read_ground_truth(args.capture)
     views = list(cap.views)[: args.views]
     gts = [None] * len(views) if gt is None else list(gt.views)[: args.views]
-    config = pipeline.PipelineConfig()
+    config = pipeline.PipelineConfig(engine=args.engine)
     models = pipeline.load_models(config)
     step_out = _bench_step(cap, views, config, models) if args.mode in ("step", "both") else None
     if args.mode == "step":
@@ -71,7 +74,7 @@ def main(argv=None) -> int:
         r = session.process(v, g)
         rows.append(dict(view=v.name, wall_s=time.perf_counter() - t0, cpu_s=time.process_time() - c0, code=int(r.code),
                          compiles=int(r.timings["compiles"]), compile_s=float(r.timings["compile_s"]),
-                         stages={s: float(r.timings.get(s, 0.0)) for s in STAGES}))
+                         stages={k: float(v) for k, v in r.timings.items() if k not in ("compiles", "compile_s")}))
         print(f"view {v.name}: {rows[-1]['wall_s']:.2f} s (cpu {rows[-1]['cpu_s']:.2f} s), "
               f"{rows[-1]['compiles']} compilations ({rows[-1]['compile_s']:.1f} s), code {r.code}", flush=True)
     finish_s = None
@@ -85,8 +88,10 @@ def main(argv=None) -> int:
     later = rows[2:] if len(rows) > 2 else rows[-1:]
     summary = {}
     print(f"\n{'stage':<12} {'first':>8} {'second':>8} {'median later':>13} {'min later':>10}")
-    for s in STAGES + ("total",):
-        get = (lambda r: r["wall_s"]) if s == "total" else (lambda r, s=s: r["stages"][s])
+    # the stages the engine reports (PipelineConfig.engine: "stages" -> lights ... fusion; "step" -> step, features)
+    present = [s for s in STAGES + ("step", "features", "photometric_scale") if any(s in r["stages"] for r in rows)]
+    for s in present + ["total"]:
+        get = (lambda r: r["wall_s"]) if s == "total" else (lambda r, s=s: r["stages"].get(s, 0.0))
         vals = [get(r) for r in later]
         summary[s] = dict(first=get(rows[0]), second=get(rows[1]) if len(rows) > 1 else None,
                           median_later=float(np.median(vals)), min_later=float(np.min(vals)))
