@@ -58,6 +58,9 @@ def cfg(method="cg", **kw):
 
 # Shared configs (each distinct config / shape compiles the solver once; keep them few).
 CONFIGS = {"cg": cfg("cg"), "lbfgs": cfg("lbfgs")}
+# refine_depth under jit (traced mask: the full-frame solve), one function for all tests so that a
+# shape and config compile once (a new `jax.jit(lambda ...)` per call compiled anew each time).
+refine_jit = jax.jit(R.refine_depth, static_argnames="config")
 
 
 # --- plain dense reference of Eq. 3 (no solver, no scaling) -------------------------------------
@@ -189,7 +192,7 @@ def test_jit_and_vmap_over_views():
     priors = np.stack([np.where(m, z * np.exp(s * zero_mean_bias(m)), 0.0) for s in (0.5, 1.0, 1.5)]).astype(np.float32)
     lam = np.where(m, 0.9, 0.0).astype(np.float32)
     c = CONFIGS["cg"]
-    f = jax.jit(lambda d: R.refine_depth(d, n.astype(np.float32), lam, m, K, c).depth)
+    f = lambda d: refine_jit(d, n.astype(np.float32), lam, m, K, c).depth  # noqa: E731
     batched = jax.vmap(f)(priors)
     for i in range(3):
         single = R.refine_depth(priors[i], n.astype(np.float32), lam, m, K, c).depth
@@ -223,7 +226,7 @@ def test_bad_inputs():
         with pytest.raises(ValueError, match="depth_prior"):
             R.refine_depth(bad, nf, lam, m, K, C)
         with pytest.raises(Exception, match="depth_prior"):
-            jax.block_until_ready(jax.jit(lambda d: R.refine_depth(d, nf, lam, m, K, C).depth)(bad))
+            jax.block_until_ready(refine_jit(bad, nf, lam, m, K, C).depth)
     # Outside the mask anything goes.
     ok = prior.copy()
     ok[0, 0] = np.nan
@@ -270,11 +273,14 @@ def test_baselines_smoke_and_orders():
     e_prior = ard(prior, z, m)
     ones = np.ones((H, W), np.float32)
     e_eq2 = ard(R.refine_depth_eq2(prior, nf, ones, m, K).depth, z, m)
-    e_const = ard(R.refine_depth_constant_confidence(prior, nf, ones, m, K, value=0.95).depth, z, m)
+    # value as a float32 scalar, the type of the default (the mask mean): one compilation for the
+    # three calls (a Python float is weakly typed and compiled a second program)
+    value = np.float32(0.95)
+    e_const = ard(R.refine_depth_constant_confidence(prior, nf, ones, m, K, value=value).depth, z, m)
     # Default constant = the mask mean of the confidence: a uniform map gives exactly that value.
     np.testing.assert_allclose(
         np.asarray(R.refine_depth_constant_confidence(prior, nf, 0.95 * ones, m, K).depth),
-        np.asarray(R.refine_depth_constant_confidence(prior, nf, ones, m, K, value=0.95).depth), rtol=2e-5)
+        np.asarray(R.refine_depth_constant_confidence(prior, nf, ones, m, K, value=value).depth), rtol=2e-5)
     e_int = ard(R.integrate_normals(prior, nf, m, K).depth, z, m)
     e_nehab = ard(R.refine_depth_nehab(prior, nf, m, K).depth, z, m)
     # Exact normals: everything that trusts them more gets closer to the truth.
@@ -319,6 +325,7 @@ def test_gradients_match_finite_differences(x64, method):
                                              adjoint_tol=1e-12), min_cos=1e-3, grazing_cos=2e-3)
     nn = jnp.asarray(n)
 
+    @jax.jit  # one compilation for the 4 evaluations per pixel below (eager, each dispatched op by op)
     def loss(prior, lam):
         return jnp.sum(wts * R.refine_depth(prior, nn, lam, m, Ks, c).depth)
 

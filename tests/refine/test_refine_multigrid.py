@@ -16,6 +16,16 @@ from jmvps.refine import _solvers as S
 # Agreement of a float32 solve with the float64 reference (issue 5: "agree to 1e-4 relative").
 AGREE32 = 1e-4
 
+# The functions under test, compiled once per shape and config and shared by the tests (the
+# library runs them under jit: refine_depth's solve is jitted). Called eagerly, every operation of
+# the hierarchy is dispatched and compiled on its own for each level's shape: the eager 37x45
+# float64 CG solve took 22.5 s to its first result against 7.4 s jitted, and 2.9 s against 5 ms
+# for a second call (same process, loaded 2-core machine).
+solve = jax.jit(S.solve_grid_least_squares, static_argnames="config")
+hierarchy_of = jax.jit(lambda p: MG.build_hierarchy(MG.stencil_from_problem(p)))
+# Under jit the mask is traced, so refine_depth solves on the full frame (its reference here).
+refine_full_frame = jax.jit(R.refine_depth, static_argnames="config")
+
 
 def sparse_normal_equations(p):
     """``J`` and ``T`` of a GridLeastSquares assembled pair by pair (scipy, float64)."""
@@ -69,8 +79,8 @@ def eq3_problem(H, W, seed, dtype=np.float32, lam_low=0.3):
 
 def test_galerkin_coarse_operator_equals_PtAP(x64):
     p, _ = eq3_problem(13, 18, 0, np.float64)  # odd height: padded aggregation
-    A = MG.stencil_from_problem(p)
-    dense_A = np.asarray(MG._dense(A))
+    A = jax.jit(MG.stencil_from_problem)(p)
+    dense_A = np.asarray(jax.jit(MG._dense)(A))
     J, _ = sparse_normal_equations(p)
     np.testing.assert_allclose(dense_A, (J.T @ J).toarray(), **TOL[np.float64])
     np.testing.assert_allclose(np.asarray(A.m).ravel(), dense_A.sum(1), **TOL[np.float64])
@@ -85,17 +95,17 @@ def test_galerkin_coarse_operator_equals_PtAP(x64):
                 Pm[v * W + u, (v // 2) * Wc + u // 2] = 1.0
     Ac = (Pm.T @ dense_A @ Pm)
     Ac[np.diag_indices_from(Ac)] = np.where(Pm.sum(0) > 0, np.diag(Ac), 1.0)
-    np.testing.assert_allclose(np.asarray(MG._dense(MG._coarsen(A))), Ac, **TOL[np.float64])
+    np.testing.assert_allclose(np.asarray(jax.jit(lambda A: MG._dense(MG._coarsen(A)))(A)), Ac, **TOL[np.float64])
 
 
 def test_v_cycle_is_symmetric_positive_definite_and_contracts(x64):
     p, _ = eq3_problem(14, 19, 1, np.float64)
-    h = MG.build_hierarchy(MG.stencil_from_problem(p))
+    h = hierarchy_of(p)
     assert len(h.levels) >= 2
     n = 14 * 19
-    M = np.asarray(jax.vmap(lambda e: MG.v_cycle(h, e.reshape(14, 19)).ravel())(jnp.eye(n)))
+    M = np.asarray(jax.jit(jax.vmap(lambda h, e: MG.v_cycle(h, e.reshape(14, 19)).ravel(), (None, 0)))(h, jnp.eye(n)))
     np.testing.assert_allclose(M, M.T, atol=1e-12 * np.abs(M).max())
-    A = np.asarray(MG._dense(h.levels[0]))
+    A = np.asarray(jax.jit(MG._dense)(h.levels[0]))
     # Eigenvalues of M A (similar to the symmetric A^1/2 M A^1/2): positive, and the error
     # propagation I - M A of one cycle is a contraction (||I - MA||_A < 1).
     ev = np.linalg.eigvals(M @ A).real
@@ -106,7 +116,7 @@ def test_v_cycle_is_symmetric_positive_definite_and_contracts(x64):
 def test_multigrid_solvers_match_sparse_direct_float64(x64, method):
     p, mask = eq3_problem(37, 45, 2, np.float64)
     x_ref = sparse_solve(p)
-    x, info = S.solve_grid_least_squares(p, R.SolverConfig(method=method, tol=1e-12, max_steps=2000))
+    x, info = solve(p, R.SolverConfig(method=method, tol=1e-12, max_steps=2000))
     assert bool(info.successful)
     np.testing.assert_allclose(np.asarray(x), x_ref, rtol=0, atol=1e-9 * np.abs(x_ref).max())
     # Outside the mask the correction is exactly 0 (rho = 1, t = 0, no pairs), island included.
@@ -119,8 +129,8 @@ def test_float32_solvers_agree_with_float64_reference(method, preconditioner):
     p, mask = eq3_problem(60, 75, 3)
     with jax.enable_x64(True):
         x_ref = sparse_solve(jax.tree_util.tree_map(lambda a: np.asarray(a, np.float64), p))
-    x, info = S.solve_grid_least_squares(p, R.SolverConfig(method=method, preconditioner=preconditioner,
-                                                           tol=1e-6 if method == "cg" else 1e-5))
+    x, info = solve(p, R.SolverConfig(method=method, preconditioner=preconditioner,
+                                      tol=1e-6 if method == "cg" else 1e-5))
     assert bool(info.successful), (method, preconditioner)
     rel = np.linalg.norm(np.asarray(x, np.float64) - x_ref) / np.linalg.norm(x_ref)
     assert rel < AGREE32, (method, preconditioner, rel)
@@ -128,8 +138,8 @@ def test_float32_solvers_agree_with_float64_reference(method, preconditioner):
 
 def test_multigrid_needs_far_fewer_iterations_than_jacobi():
     p, _ = eq3_problem(96, 110, 4, lam_low=0.97)  # prior weights near their floor: ill-conditioned
-    _, mg = S.solve_grid_least_squares(p, R.SolverConfig(method="cg", tol=1e-5))
-    _, jac = S.solve_grid_least_squares(p, R.SolverConfig(method="cg", tol=1e-5, preconditioner="jacobi"))
+    _, mg = solve(p, R.SolverConfig(method="cg", tol=1e-5))
+    _, jac = solve(p, R.SolverConfig(method="cg", tol=1e-5, preconditioner="jacobi"))
     assert bool(mg.successful) and bool(jac.successful)
     assert int(mg.num_steps) * 4 < int(jac.num_steps), (int(mg.num_steps), int(jac.num_steps))
 
@@ -138,9 +148,9 @@ def test_multigrid_solve_vmaps_and_handles_zero_rhs():
     p, _ = eq3_problem(20, 26, 5)
     p2 = p._replace(t_h=0 * p.t_h, t_v=0 * p.t_v, t_d=0 * p.t_d)  # zero right-hand side
     batch = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b]), p, p2)
-    f = jax.vmap(lambda q: S.solve_grid_least_squares(q, R.SolverConfig(tol=1e-6))[0])
+    f = jax.jit(jax.vmap(lambda q: S.solve_grid_least_squares(q, R.SolverConfig(tol=1e-6))[0]))
     xb = np.asarray(f(batch))
-    x0, _ = S.solve_grid_least_squares(p, R.SolverConfig(tol=1e-6))
+    x0, _ = solve(p, R.SolverConfig(tol=1e-6))
     np.testing.assert_allclose(xb[0], np.asarray(x0), rtol=1e-5, atol=1e-7)
     assert np.all(xb[1] == 0)
 
@@ -164,7 +174,7 @@ def test_concrete_mask_solves_on_its_box_and_matches_full_frame():
     lam = np.where(mask, rng.uniform(0.5, 0.99, (H, W)), 0.0).astype(np.float32)
     c = R.RefineConfig(solver=R.SolverConfig(tol=1e-6))
     boxed = R.refine_depth(prior, n, lam, mask, K, c)  # concrete: cropped solve
-    full = jax.jit(lambda d: R.refine_depth(d, n, lam, mask, K, c))(prior)  # traced: full frame
+    full = refine_full_frame(prior, n, lam, mask, K, c)  # traced: full frame
     assert boxed.depth.shape == (H, W)
     zpd = np.log(np.where(mask, prior, 1.0))
     d_b, d_f = np.asarray(boxed.log_depth) - zpd * mask, np.asarray(full.log_depth) - zpd * mask
@@ -177,7 +187,7 @@ def test_mask_box_moving_object_compiles_once():
     """The box's position is traced: the same object at another place in the frame reuses the
     compiled solve (the pipeline's masks move from view to view)."""
     from jmvps.geometry import intrinsics
-    H, W = 64, 80
+    H, W = 70, 90  # the frame of the test above: their full-frame reference compiles once for both
     K = np.asarray(intrinsics(70.0, 66.0, 40.3, 31.7))
     v, u = np.mgrid[:H, :W]
     n = np.broadcast_to(np.asarray([0.1, -0.05, -1.0], np.float32) / np.float32(np.sqrt(1.0125)), (H, W, 3))
@@ -195,6 +205,6 @@ def test_mask_box_moving_object_compiles_once():
         if len(outs) > 1:
             assert R._refine._solve_on_box._cache_size() == before, "a moved box recompiled"
         # same minimiser as the full-frame (traced) solve, at every position
-        full = jax.jit(lambda d: R.refine_depth(d, n, lam, mask, K, c))(prior)
+        full = refine_full_frame(prior, n, lam, mask, K, c)  # one compilation for the three positions
         np.testing.assert_allclose(np.asarray(out.depth), np.asarray(full.depth), rtol=1e-4, atol=1e-6)
         assert np.all(np.asarray(out.depth)[~mask] == 0)
