@@ -3,6 +3,8 @@ the refinement before (or without) the normal network."""
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
@@ -24,6 +26,9 @@ def _rotate_small(n, axis, angle):
     return n * c + jnp.cross(axis, n) * s + axis * jnp.sum(axis * n, -1, keepdims=True) * (1 - c)
 
 
+@functools.partial(jax.jit, static_argnames=(
+    "sigma_min_deg", "sigma_max_deg", "field_sigma", "outlier_fraction", "outlier_deg", "bias_deg",
+    "confidence_scale_deg", "confidence_noise", "discontinuity", "discontinuity_confidence"))
 def perturb_normals(key, normals, mask, *, sigma_min_deg: float = 1.0, sigma_max_deg: float = 15.0,
                     field_sigma: float = 12.0, outlier_fraction: float = 0.03,
                     outlier_deg: tuple[float, float] = (25.0, 45.0), bias_deg: float = 1.0,
@@ -45,6 +50,11 @@ def perturb_normals(key, normals, mask, *, sigma_min_deg: float = 1.0, sigma_max
     * with ``depth`` given, pixels at a depth discontinuity inside the mask (a neighbour with
       ``|dz| / z > discontinuity``: self-occlusions, where a pixel mixes two surfaces and a PS
       network's normal is ill-defined) get ``Lambda * discontinuity_confidence``.
+
+    Jit-compiled, one program per shape and settings (static): run eagerly, its ~60 operations
+    were each dispatched and compiled on their own (one 48x56 view, the refinement notebook's,
+    2-core machine: first call 5.8 s eager against 2.9 s compiled at load ~3.5, 22.1 s against
+    7.8 s at load ~12).
 
     Args:
         key: PRNG key.
