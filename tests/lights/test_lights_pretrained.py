@@ -29,7 +29,10 @@ def test_load_pretrained_and_run_on_a_simulated_view():
 
 def test_save_load_round_trip(tmp_path):
     cfg = lights.LCNetConfig(width=0.125, input_size=32, window=None)
-    params = lights.init_lcnet(jax.random.PRNGKey(0), cfg)
+    # The parameters do not depend on the decoding window: initialised with the default window,
+    # the config of test_lights_lcnet.py's tiny net, whose compiled init this reuses in a suite run
+    # (the init is compiled per config: ~16 s on a loaded 2-core machine).
+    params = lights.init_lcnet(jax.random.PRNGKey(0), dataclasses.replace(cfg, window=2))
     size = lights.save_weights(tmp_path / "w.msgpack", params, cfg)
     assert size > 0
     loaded, cfg2 = lights.load_weights(tmp_path / "w.msgpack")
