@@ -546,17 +546,10 @@ class Session:
         return float(self.config.standoff)
 
     def _refine(self, prior_depth, normals, confidence, mask):
-        cfg = self.config
-        args = (jnp.asarray(prior_depth), normals, confidence, jnp.asarray(mask), self.K)
-        if cfg.refine_mode == "prior_only":
+        if self.config.refine_mode == "prior_only":
             return np.asarray(prior_depth, np.float32)
-        if cfg.refine_mode == "eq2":
-            out = refine.refine_depth_eq2(*args, config=cfg.refine)
-        elif cfg.refine_mode == "constant":
-            out = refine.refine_depth_constant_confidence(*args, config=cfg.refine)
-        else:
-            out = refine.refine_depth(*args, config=cfg.refine)
-        return np.asarray(_block(out.depth), np.float32)
+        out = _step.refine_view(self.config, jnp.asarray(prior_depth), normals, confidence, jnp.asarray(mask), self.K)
+        return np.asarray(_block(out), np.float32)
 
     def _init_volume(self, depth, mask, T):
         cfg = self.config

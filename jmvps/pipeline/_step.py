@@ -406,7 +406,9 @@ def _light_model(params: StepParams, state: StepState, set_scale, e_logmean, int
     return lights._replace(intensities=e_pooled.astype(jnp.float32)), log_e, e_logmean
 
 
-def _refine(cfg: PipelineConfig, prior_depth, normals, confidence, mask, K):
+def refine_view(cfg: PipelineConfig, prior_depth, normals, confidence, mask, K):
+    """The refined depth of ``cfg.refine_mode`` (Eq. 3 or an ablation; the prior itself for
+    ``"prior_only"``), float32."""
     if cfg.refine_mode == "prior_only":
         return prior_depth
     args = (prior_depth, normals, confidence, mask, K)
@@ -538,7 +540,7 @@ def _step_jit(params: StepParams, state: StepState, view: StepView):
             lambda: depth_mod.align_with_normals(inv, normals, conf, mask, K, cfg.standoff)[0],
             lambda: depth_mod.align_with_normals(inv, normals, conf, mask, K, cfg.standoff, reference_depth=model_depth,
                                                  reference_mask=valid_model)[0]).astype(jnp.float32)
-        refined = _refine(cfg, prior, normals, conf, mask, K)
+        refined = refine_view(cfg, prior, normals, conf, mask, K)
         if cfg.refine_mode != "prior_only":
             c = object_centre(jnp.where(mask, refined, 0.0), K, normals)
             dist = jnp.linalg.norm(c)
