@@ -213,7 +213,7 @@ def _section(title, data, body):
     s = data["settings"]
     note = " **(quick settings: machinery check, not the paper's protocol)**" if s.get("quick") else ""
     commits = sorted({r.get("commit") or s.get("commit") or "?" for r in data["rows"]})
-    return [f"## {title}", "", f"`{s['command']}` — {s['views']} views, {s['size']}² px, TSDF {s['resolution']}, "
+    return [f"## {title}", "", f"last run `{s['command']}` — {s['views']} views, {s['size']}² px, TSDF {s['resolution']}, "
             f"S = {s['samples']}{note}; code at commit {', '.join(commits)}", ""] + body + [""]
 
 
@@ -230,10 +230,12 @@ def write_results(args=None):
         by = {}
         for r in d["rows"]:
             by.setdefault(r["object"], {})[r["tag"]] = r
-        body = _table(["object", "material", "ours", "ours + IBA", "ours + MVR", "Chamfer ours + MVR (mm)", "views fused (ours / IBA)"],
+        body = _table(["object", "material", "ours", "ours + IBA", "ours + MVR", "Chamfer ours + MVR (mm)", "views fused (ours / IBA)",
+                       "commit"],
                       [[o, t["ours"]["material"], _f(t.get("ours", {}).get("fscore")), _f(t.get("ours+IBA", {}).get("fscore")),
                         _f(t.get("ours+MVR", {}).get("fscore")), _f(t.get("ours+MVR", {}).get("chamfer_mm")),
-                        f"{t['ours']['fused']} / {t.get('ours+IBA', {}).get('fused', '-')} of {t['ours']['views']}"] for o, t in by.items()])
+                        f"{t['ours']['fused']} / {t.get('ours+IBA', {}).get('fused', '-')} of {t['ours']['views']}",
+                        t["ours"].get("commit", "?")] for o, t in by.items()])
         lines += _section("Table 1 — F-score per object", d, body)
         body = _table(["object", "first view (s)", "median per view (s)", "mesh (s)", "whole run (s)", "slowest stage (median s)"],
                       [[o, _f(t["ours"]["first_view_s"], 1), _f(t["ours"]["per_view_median_s"], 2), _f(t["ours"]["mesh_s"], 1),
