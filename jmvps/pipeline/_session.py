@@ -593,6 +593,9 @@ class Session:
 
         Returns:
             ``trimesh.Trimesh`` in world metres with vertex normals.
+
+        The session's own volume and, with the step engine, the step's state stay those of before
+        the correction: views processed after ``finish`` continue from the uncorrected model.
         """
         drift = self.config.drift if drift is None else drift
         if self.volume is None:
