@@ -30,6 +30,7 @@ import numpy as np
 
 from ..geometry import check_intrinsics, normals_to_log_depth_gradients, pixel_rays
 from ..refine._checks import is_traced
+from ..lights._nearfield import object_centre_traced
 from ._order import _masked_median
 
 __all__ = ["align_with_normals"]
@@ -39,27 +40,6 @@ _RIDGE = 1e-2  # jmvps.lights.object_centre's default
 _ZOOMS, _ZOOM_POINTS = 2, 64
 
 
-def _object_centre(z, K, normals, ridge: float = _RIDGE):
-    """Traced twin of :func:`jmvps.lights.object_centre` with normals: the point nearest to the
-    normal lines ``X_i + s n_i`` of the pixels ``z > 0``, Tikhonov-regularised towards their
-    centroid by ``ridge`` (relative to the mean eigenvalue); the centroid when no normal is valid.
-    ``(3,)`` camera frame, metres."""
-    H, W = z.shape
-    valid = z > 0
-    X = z[..., None] * pixel_rays(K, H, W)
-    cnt = jnp.maximum(jnp.sum(valid), 1)
-    centroid = jnp.sum(jnp.where(valid[..., None], X, 0.0), (0, 1)) / cnt
-    nn = jnp.linalg.norm(normals, axis=-1)
-    ok = valid & (nn > 0.5)
-    n = jnp.where(ok[..., None], normals / jnp.where(ok, nn, 1.0)[..., None], 0.0)
-    okf = ok.astype(z.dtype)
-    # sum_i (I - n_i n_i^T) and sum_i (I - n_i n_i^T) X_i over the valid pixels
-    A = jnp.sum(okf) * jnp.eye(3, dtype=z.dtype) - jnp.einsum("hwi,hwj->ij", n, n)
-    Xo = jnp.where(ok[..., None], X, 0.0)
-    b = jnp.sum(Xo, (0, 1)) - jnp.einsum("hwi,hwj,hwj->i", n, n, Xo)
-    lam = ridge * jnp.trace(A) / 3.0
-    c = jnp.linalg.solve(A + lam * jnp.eye(3, dtype=z.dtype), b + lam * centroid)
-    return jnp.where(jnp.any(ok), c, centroid)
 
 
 def _pair_cost(r, dp, pp, gg, ww):
@@ -119,7 +99,7 @@ def _align(p, normals, confidence, mask, K, standoff, reference_depth, reference
         k = jnp.argmin(c)
     r = grid[k]
     z_rel = jnp.where(mask, 1.0 / jnp.maximum(p + r, 1e-12), 0.0)
-    centre = _object_centre(z_rel, K, normals)
+    centre = object_centre_traced(z_rel, K, normals, ridge=_RIDGE)
     dist = jnp.linalg.norm(centre)
     dist = jnp.where(jnp.isfinite(dist) & (dist > 0), dist, _masked_median(z_rel, mask))
     a = standoff / dist

@@ -31,7 +31,7 @@ from ._lcnet import (
     num_params,
     preprocess,
 )
-from ._nearfield import NearFieldRig, estimate_led_positions, object_centre, per_pixel_lights
+from ._nearfield import NearFieldRig, estimate_led_positions, object_centre, object_centre_traced, per_pixel_lights
 from ._pool import PoolState, init_pool, robust_mean_directions, robust_mean_scalars, update_pool
 from ._pretrained import WEIGHTS_PATH, load_pretrained, load_weights, save_weights
 from ._train import make_optimizer, make_train_step, predict_batch, prepare_batch
@@ -68,6 +68,7 @@ __all__ = [
     "make_train_step",
     "num_params",
     "object_centre",
+    "object_centre_traced",
     "per_pixel_lights",
     "predict_batch",
     "prepare_batch",

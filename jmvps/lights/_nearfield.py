@@ -31,7 +31,7 @@ import numpy as np
 
 from jmvps.geometry import check_intrinsics
 
-__all__ = ["NearFieldRig", "object_centre", "estimate_led_positions", "per_pixel_lights"]
+__all__ = ["NearFieldRig", "object_centre", "object_centre_traced", "estimate_led_positions", "per_pixel_lights"]
 
 
 class NearFieldRig(NamedTuple):
@@ -97,6 +97,36 @@ def object_centre(depth, K, normals=None, *, ridge: float = 1e-2) -> np.ndarray:
     b = np.einsum("nij,nj->i", P, X)
     lam = ridge * np.trace(A) / 3.0
     return np.linalg.solve(A + lam * np.eye(3), b + lam * centroid)
+
+
+def object_centre_traced(depth, K, normals=None, *, ridge: float = 1e-2):
+    """Traceable twin of :func:`object_centre` (inside ``jax.jit``, no host checks): the centroid
+    of the pixels ``depth > 0``, or with normals the point nearest to their normal lines
+    ``X_i + s n_i``, Tikhonov-regularised towards the centroid by ``ridge`` (relative to the mean
+    eigenvalue); the centroid when no normal is valid. ``(3,)`` camera frame, metres."""
+    import jax.numpy as jnp
+
+    from jmvps.geometry import pixel_rays
+
+    z = depth
+    H, W = z.shape
+    valid = z > 0
+    X = jnp.where(valid, z, 0.0)[..., None] * pixel_rays(K, H, W)
+    cnt = jnp.maximum(jnp.sum(valid), 1)
+    centroid = jnp.sum(jnp.where(valid[..., None], X, 0.0), (0, 1)) / cnt
+    if normals is None:
+        return centroid
+    nn = jnp.linalg.norm(normals, axis=-1)
+    ok = valid & (nn > 0.5)
+    n = jnp.where(ok[..., None], normals / jnp.where(ok, nn, 1.0)[..., None], 0.0)
+    okf = ok.astype(z.dtype)
+    # sum_i (I - n_i n_i^T) and sum_i (I - n_i n_i^T) X_i over the valid pixels
+    A = jnp.sum(okf) * jnp.eye(3, dtype=z.dtype) - jnp.einsum("hwi,hwj->ij", n, n)
+    Xo = jnp.where(ok[..., None], X, 0.0)
+    b = jnp.sum(Xo, (0, 1)) - jnp.einsum("hwi,hwj,hwj->i", n, n, Xo)
+    lam = ridge * jnp.trace(A) / 3.0
+    c = jnp.linalg.solve(A + lam * jnp.eye(3, dtype=z.dtype), b + lam * centroid)
+    return jnp.where(jnp.any(ok), c, centroid)
 
 
 def estimate_led_positions(

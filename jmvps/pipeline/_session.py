@@ -197,15 +197,13 @@ class Session:
         out = jax.tree_util.tree_map(np.asarray, out)
         self._step_state = state
         timings["step"] = time.perf_counter() - t0
-        median = np.median(images, axis=0)
+        median = np.asarray(depth_mod.median_image(images))  # (the numbers of np.median, faster)
         T, code, refined = np.asarray(out.T_world_cam, np.float64), int(out.code), np.asarray(out.depth, np.float32)
         if self._prev is None:
             source = "nominal" if view.T_world_cam_nominal is not None else "identity"
         else:
             source = "odometry" if (view.T_world_cam_nominal is not None and self._prev["nominal"] is not None) else "previous"
         inl, rmse = float(out.inlier_ratio), float(out.rmse)
-        near = normals_mod.NearLights(jnp.asarray(self.led_positions, jnp.float32), jnp.asarray(out.led_intensities),
-                                      float(cfg.led_mu), jnp.asarray(refined), jnp.asarray(self.K), float(cfg.standoff))
         if (code != _SUCCESS and not bool(out.fused) and self._prev is not None and cfg.tracker.use_features
                 and self._prev.get("image") is not None):
             t0 = time.perf_counter()
@@ -225,8 +223,9 @@ class Session:
                     refined = (float(res.scale) * refined).astype(np.float32)
                     inl, rmse = float(res.inlier_ratio), float(res.rmse)
                     volume = self._integrate(state.volume, refined, mask, T, out.normals)
-                    albedo = _albedo_map(images, near._replace(depth=jnp.asarray(refined)), out.normals, mask) \
-                        if cfg.photometric_scale else np.asarray(state.prev_albedo)
+                    near = normals_mod.NearLights(jnp.asarray(self.led_positions, jnp.float32), jnp.asarray(out.led_intensities),
+                                                  float(cfg.led_mu), jnp.asarray(refined), jnp.asarray(self.K), float(cfg.standoff))
+                    albedo = _albedo_map(images, near, out.normals, mask) if cfg.photometric_scale else np.asarray(state.prev_albedo)
                     f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
                     nominal = view.T_world_cam_nominal
                     self._step_state = state.replace(

@@ -43,7 +43,8 @@ from .. import depth as depth_mod
 from .. import lights as lights_mod
 from .. import normals as normals_mod
 from .. import refine, register, tsdf
-from ..geometry import check_intrinsics
+from ..depth._order import _masked_median
+from ..geometry import backproject, check_intrinsics
 from ..normals._least_squares import solve_sym3
 from ._config import PipelineConfig
 from ._models import Models, load_models
@@ -289,36 +290,10 @@ def init_state(params: StepParams) -> StepState:
 
 
 # ------------------------------------------------------------------------------ pieces (traced)
-def _points(depth, K):
-    H, W = depth.shape
-    v, u = jnp.meshgrid(jnp.arange(H, dtype=jnp.float32), jnp.arange(W, dtype=jnp.float32), indexing="ij")
-    return jnp.stack([(u - K[0, 2]) / K[0, 0] * depth, (v - K[1, 2]) / K[1, 1] * depth, depth], -1)
-
-
-def object_centre(depth, K, normals=None, *, ridge: float = 1e-2):
-    """Traced :func:`jmvps.lights.object_centre`: the centroid of the valid (``> 0``) depth
-    pixels, or with normals the ridge-regularised point nearest to the normal lines."""
-    valid = depth > 0
-    X = _points(jnp.where(valid, depth, 0.0), K)
-    w = valid.astype(jnp.float32)
-    centroid = jnp.sum(w[..., None] * X, (0, 1)) / jnp.maximum(jnp.sum(w), 1.0)
-    if normals is None:
-        return centroid
-    nn_ = jnp.linalg.norm(normals, axis=-1)
-    w = w * (nn_ > 0.5)
-    n = normals / jnp.maximum(nn_, 1e-12)[..., None]
-    P = jnp.eye(3) - n[..., :, None] * n[..., None, :]
-    A = jnp.einsum("hw,hwij->ij", w, P)
-    b = jnp.einsum("hw,hwij,hwj->i", w, P, X)
-    lam = ridge * jnp.trace(A) / 3.0
-    c = jnp.linalg.solve(A + lam * jnp.eye(3), b + lam * centroid)
-    return jnp.where(jnp.sum(w) > 0, c, centroid)
-
-
 def _bounds(depth, mask, K, T, depth_extent: float, margin: float = 0.15):
     """Traced :func:`jmvps.tsdf.bounds_from_depth` (``(2, 3)`` world box)."""
     valid = mask & (depth > 0)
-    X = _points(jnp.where(valid, depth, 0.0), K).reshape(-1, 3)
+    X = backproject(jnp.where(valid, depth, 0.0), K).reshape(-1, 3)
     v = valid.reshape(-1)
     big = jnp.float32(1e6)
     lo = jnp.min(jnp.where(v[:, None], X, big), 0)
@@ -358,16 +333,6 @@ def albedo_map(images, lights, normals, mask, *, min_shading: float = 0.2, dark:
     return jnp.where(good & jnp.isfinite(rho), rho, 0.0)
 
 
-def _masked_median(x, ok):
-    """Median of ``x`` over ``ok`` (flattened); nan when empty."""
-    x = jnp.where(ok, x, jnp.inf).reshape(-1)
-    n = jnp.sum(ok)
-    s = jnp.sort(x)
-    lo = s[jnp.maximum((n - 1) // 2, 0)]
-    hi = s[jnp.maximum(n // 2, 0)]
-    return jnp.where(n > 0, 0.5 * (lo + hi), jnp.nan)
-
-
 def _pooled_log_e(hist, count, log_e):
     """The Session's pooling of calibrated log intensities: median over the stops so far (mean
     while fewer than 3), this stop included."""
@@ -387,7 +352,7 @@ def _light_model(params: StepParams, state: StepState, set_scale, e_logmean, int
     Returns ``(lights, log_e, e_logmean)``."""
     cfg = params.config
     d = jnp.where(mask, depth, 0.0)
-    centre = object_centre(d, params.K)
+    centre = lights_mod.object_centre_traced(d, params.K)
     P = params.led_positions
     v = centre[None] - P
     dist = jnp.linalg.norm(v, axis=1)
@@ -425,7 +390,7 @@ def _photometric_log_scale(images, lights, normals, mask, depth, T, state: StepS
     """Traced ``Session._photometric_scale``: ``(log s, ok)`` making this stop's albedo agree with
     the last fused stop's at the same surface points."""
     H, W = mask.shape
-    X = _points(depth, K)
+    X = backproject(depth, K)
     T_prev_cam = jnp.linalg.inv(state.prev_T) @ T
     Xp = X @ T_prev_cam[:3, :3].T + T_prev_cam[:3, 3]
     zp = Xp[..., 2]
@@ -535,14 +500,13 @@ def _step_jit(params: StepParams, state: StepState, view: StepView):
         lights, log_e, e_logmean = _light_model(params, state, first & (i == 0), e_logmean, ints, depth_l, mask, images)
         normals, conf = normals_mod.estimate_normals(
             images, lights, mask, key=key, method=cfg.normals_method, K=K, num_samples=cfg.num_samples, net=net)
-        prior = jax.lax.cond(
-            first,
-            lambda: depth_mod.align_with_normals(inv, normals, conf, mask, K, cfg.standoff)[0],
-            lambda: depth_mod.align_with_normals(inv, normals, conf, mask, K, cfg.standoff, reference_depth=model_depth,
-                                                 reference_mask=valid_model)[0]).astype(jnp.float32)
+        # the scale from the model where it overlaps (later stops), else (the first stop: no
+        # model, valid_model is empty) from the stand-off
+        prior = depth_mod.align_with_normals(inv, normals, conf, mask, K, cfg.standoff, reference_depth=model_depth,
+                                             reference_mask=valid_model)[0].astype(jnp.float32)
         refined = refine_view(cfg, prior, normals, conf, mask, K)
         if cfg.refine_mode != "prior_only":
-            c = object_centre(jnp.where(mask, refined, 0.0), K, normals)
+            c = lights_mod.object_centre_traced(jnp.where(mask, refined, 0.0), K, normals)
             dist = jnp.linalg.norm(c)
             s = jnp.where(jnp.isfinite(dist) & (dist > 0), cfg.standoff / dist, 1.0)
             refined = jnp.where(first, s * refined, refined)
