@@ -63,13 +63,18 @@ def test_estimate_normals_compiles_once_over_masks():
     key = jax.random.PRNGKey(0)
     fn = _estimate._estimate_view
     for method, kw in (("sparse", dict(net=net)), ("least_squares", {})):
+        # (the first mask may find the program compiled by another test of the same process —
+        # pytest-xdist workers run several files — so count from the first call on)
         before = fn._cache_size()
         for i, mask in enumerate(_masks(H, W, (0.05, 0.4, 0.95))):
             # chunk_size 128 < H W: the masks occupy 1, ~5 and ~12 chunks
             lt = lights._replace(mu=np.float32(lights.mu)) if i == 1 else lights  # a numpy scalar field
             n, c = estimate_normals(images, lt, mask, key=key, method=method, chunk_size=128, num_samples=3, **kw)
             assert np.all(c[~mask] == 0) and np.all(np.isfinite(n))
-        assert fn._cache_size() == before + 1, f"{method}: {fn._cache_size() - before} compilations for 3 masks"
+            if i == 0:
+                first = fn._cache_size()
+                assert first - before <= 1
+        assert fn._cache_size() == first, f"{method}: {fn._cache_size() - first} compilations for 2 new masks"
 
 
 def test_calibrate_compiles_once_over_masks():
@@ -81,7 +86,10 @@ def test_calibrate_compiles_once_over_masks():
         lt = lights._replace(mu=np.float32(lights.mu), reference_distance=np.float64(0.1)) if i else lights
         cal = calibrate_intensities(images, lt, mask)
         assert np.all(np.isfinite(np.asarray(cal.intensities)))
-    assert fn._cache_size() == before + 1
+        if i == 0:  # (may have been compiled by another test of the same xdist worker)
+            first = fn._cache_size()
+            assert first - before <= 1
+    assert fn._cache_size() == first
 
 
 def test_packed_chunks_match_the_per_pixel_core():
