@@ -21,7 +21,7 @@ from ._robust import (
     tls_rho,
     tls_weight,
 )
-from ._tracker import TrackerConfig, ViewRegistration, predict_pose, register_view
+from ._tracker import TrackerConfig, ViewRegistration, pose_jump_exceeded, predict_pose, register_view
 
 __all__ = [
     "FeatureConfig",
@@ -47,6 +47,7 @@ __all__ = [
     "make_reference",
     "match_features",
     "pairwise_consistency",
+    "pose_jump_exceeded",
     "predict_pose",
     "prune_by_consistency",
     "register_view",

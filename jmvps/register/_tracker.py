@@ -20,7 +20,7 @@ from ._codes import RegistrationCode
 from ._features import FeatureConfig, FeatureResult, feature_registration
 from ._icp import IcpConfig, IcpReference, track
 
-__all__ = ["TrackerConfig", "ViewRegistration", "predict_pose", "register_view"]
+__all__ = ["TrackerConfig", "ViewRegistration", "pose_jump_exceeded", "predict_pose", "register_view"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -92,6 +92,18 @@ def predict_pose(T_world_prev, T_world_prev_nominal=None, T_world_cur_nominal=No
     return T_prev @ motion, "odometry"
 
 
+def pose_jump_exceeded(T_from, T_to, config: IcpConfig) -> bool:
+    """Whether ``T_to`` rotates or moves its camera centre further from ``T_from`` than ICP's
+    ``POSE_JUMP`` gate allows (``config.max_rotation_jump`` / ``max_translation_jump``); True
+    for a non-finite pose."""
+    if not (np.all(np.isfinite(T_from)) and np.all(np.isfinite(T_to))):
+        return True
+    D = np.linalg.inv(np.asarray(T_from, np.float64)) @ np.asarray(T_to, np.float64)
+    angle = np.arccos(np.clip((np.trace(D[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))
+    move = np.linalg.norm(np.asarray(T_to, np.float64)[:3, 3] - np.asarray(T_from, np.float64)[:3, 3])
+    return bool(angle > config.max_rotation_jump or move > config.max_translation_jump)
+
+
 def _attempt(depth, K, reference, T_init, config, normals):
     res = track(
         np.asarray(depth, np.float32), np.asarray(K, np.float32), reference, np.asarray(T_init, np.float32),
@@ -144,6 +156,10 @@ def register_view(
         if feat.code == int(RegistrationCode.SUCCESS):
             T_feat = np.asarray(T_world_prev, np.float64) @ feat.T_dst_src
             res_f, code_f = _attempt(depth, K, reference, T_feat, config.icp, normals)
+            if (code_f == int(RegistrationCode.SUCCESS) and source == "odometry"
+                    and pose_jump_exceeded(T_init, res_f.T_world_cam, config.icp)):
+                # features may not move the pose further from the odometry than ICP may
+                code_f = int(RegistrationCode.POSE_JUMP)
             if code_f == int(RegistrationCode.SUCCESS) or res is None:
                 res, code, source = res_f, code_f, "features"
     if res is None:  # features-first policy and features failed: fall back to the prior

@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 import pytest
 import trimesh
@@ -255,3 +257,32 @@ def test_correspondences_on_a_plane_with_holes_match_a_direct_evaluation():
     J = np.concatenate([np.broadcast_to(n_plane, X.shape), np.cross(X, n_plane)], -1)[ok]
     np.testing.assert_allclose(np.asarray(res.information, np.float64), J.T @ J,
                                **TOL[np.float32])
+
+
+def test_pose_jump_gate_against_the_odometry(scene):
+    """The pipeline's odometry gate (``max_rotation_jump`` 3 deg): odometry 4 deg off makes ICP
+    correct more than the gate allows, so the view is a POSE_JUMP and keeps the prediction; the
+    library's loose default accepts the same correction."""
+    from jmvps.register import pose_jump_exceeded
+
+    _, (T0, T1), (D0, D1) = scene
+    ref = make_reference(D0, K, T0)
+    nominal1 = _perturb(T1, 4.0, 0.002, 9)
+    assert _err(nominal1, T1)[0] > 3.5
+    loose = TrackerConfig(icp=CFG, use_features=False)
+    out = register_view(D1, K, ref, T0, T_world_prev_nominal=T0, T_world_cur_nominal=nominal1, config=loose)
+    assert out.code == RegistrationCode.SUCCESS and _err(out.T_world_cam, T1)[0] < 0.2
+    tight = TrackerConfig(icp=dataclasses.replace(CFG, max_rotation_jump=np.radians(3.0), max_translation_jump=0.01),
+                          use_features=False)
+    out = register_view(D1, K, ref, T0, T_world_prev_nominal=T0, T_world_cur_nominal=nominal1, config=tight)
+    assert out.code == RegistrationCode.POSE_JUMP and out.source == "failed"
+    np.testing.assert_allclose(out.T_world_cam, nominal1, atol=1e-12)
+    # the host-side check (used for the feature fallback) against a plain computation
+    for rot, move in ((2.9, 0.0), (3.1, 0.0), (0.0, 0.0099), (0.0, 0.0101)):
+        T = np.eye(4)
+        c, s = np.cos(np.radians(rot)), np.sin(np.radians(rot))
+        T[:3, :3] = np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+        T[:3, 3] = [move, 0.0, 0.0]
+        want = rot > 3.0 or move > 0.01
+        assert pose_jump_exceeded(T1, T1 @ T, tight.icp) == want, (rot, move)
+    assert pose_jump_exceeded(T1, np.full((4, 4), np.nan), tight.icp)
