@@ -6,6 +6,7 @@ from ._align import AlignedPrior, align_depth_prior, align_to_standoff, inverse_
 from ._align_normals import align_with_normals
 from ._data import render_depth_dataset
 from ._loss import gradient_matching, normalize_median_mad, ssi_loss, ssi_mae, ssi_mse
+from ._photometric import PhotometricScale, photometric_depth_scale
 from ._model import (
     DepthModel,
     DepthNet,
@@ -39,6 +40,8 @@ __all__ = [
     "median_image",
     "normalize_image",
     "normalize_median_mad",
+    "PhotometricScale",
+    "photometric_depth_scale",
     "predict_inverse_depth",
     "prepare_batch",
     "render_depth_dataset",
