@@ -18,8 +18,14 @@ from ..register import IcpConfig, TrackerConfig
 #: capture, where a crop compiles once per box size (several seconds each; the full-frame solve
 #: of a 250² view costs ~4 ms more than the crop, ``benchmarks/bench_refine.py``).
 DEFAULT_REFINE = RefineConfig(prior_scale=0.03, crop_to_mask=False)
-#: Frame-to-model ICP with a scale for the live depth (shape from normals is known up to scale).
-DEFAULT_TRACKER = TrackerConfig(icp=IcpConfig(estimate_scale=True))
+#: Frame-to-model ICP with a scale for the live depth (shape from normals is known up to scale),
+#: and a pose-jump gate against the odometry prediction at 6x / 5x the simulator's per-stop
+#: odometry error (0.5 deg, 2 mm RMS): registration only has to correct one stop's odometry
+#: error, so a larger correction is a wrong ICP minimum (the library default, 20 deg / 5 cm,
+#: assumes no odometry). Measured at the Table-1 protocol (36 views, 250 px) with
+#: ``lost_views="odometry"``: spot F 0.059 -> 0.118 (23 -> 36 views fused, mean rotation error
+#: 13.1 -> 3.9 deg); the sculpture unchanged (0.144 / 0.142, no drift correction).
+DEFAULT_TRACKER = TrackerConfig(icp=IcpConfig(estimate_scale=True, max_rotation_jump=0.0524, max_translation_jump=0.01))
 
 __all__ = ["PipelineConfig"]
 
@@ -71,6 +77,22 @@ class PipelineConfig:
             ``"constant"``, ``"prior_only"``).
         standoff: distance (metres) from the camera to the object's centre at the first stop,
             used for the metric alignment of the first view (the robot's known stand-off).
+        first_scale: where the first view's metric depth scale comes from (every later view takes
+            its scale from the model): ``"standoff"`` (the object's centre, the nearest point to
+            the normal lines, put at ``standoff``) or ``"photometric"`` (the stand-off scale, then
+            the near-field light cue of :func:`jmvps.depth.photometric_depth_scale`: the scale at
+            which the LED ring's images fit a Lambertian surface best; needs ``light_model="near"``
+            with known LED positions, else the stand-off alone). Measured on the built-in sculpture
+            (matte), refined first view: stand-off 0.76 % too near, photometric within 0.01 %;
+            diffuse reflection assumed (see that function for glossy objects). Whole default
+            capture (36 views, 250 px, incremental+global), stand-off / photometric: depth ARD
+            0.013 / 0.0058, mean pose error 1.29 / 1.06 deg, F after a similarity alignment 0.615 /
+            0.825, but F after the rigid trajectory alignment (the report's) 0.811 / 0.580: with
+            the right depth scale the registration still places the cameras 0.31 mm too far back
+            on average (registering each view's refined depth to a perfect model leaves 0.5-1.4 mm,
+            0.5-0.7 deg: the depth's shape), so the fused surface lies 0.39 mm outside the truth
+            (stand-off: 0.25 mm, the too-near depth and a too-small trajectory partly cancel).
+            Hence not the default.
         object_radius: rough object radius (metres) bounding the TSDF volume and the depth extent.
         tsdf_resolution: voxels along the longest side of the object's bounding volume (paper: 512).
         tsdf_truncation_voxels: TSDF truncation in voxels.
@@ -109,6 +131,10 @@ class PipelineConfig:
             on the shared meshes). Fusing at the odometry does not cure that when the per-view
             depth is poor: stanford-bunny, 128 px, 36 views: F 0.028 (11 views fused) skipping,
             0.012 (36 fused, Chamfer 9.8 -> 20 mm) at the odometry, 0.153 with the true poses.
+            With the odometry gate of :data:`DEFAULT_TRACKER` (Table-1 protocol, no drift
+            correction) fusing at the odometry is the default: skip / odometry F spot 0.059 /
+            0.118, stanford-bunny 0.030 / 0.028 (Chamfer 10.6 / 7.2 mm, mean rotation error 8.8 /
+            3.8 deg, 10 / 36 views fused), sculpture 0.144 / 0.142.
         engine: how :class:`Session` runs the per-view stages: ``"step"`` (the one jitted
             :func:`jmvps.pipeline.step`, then on the host only the feature fallback of a view
             ICP rejected and the drift correction; needs the default per-view path and known LED
@@ -130,6 +156,7 @@ class PipelineConfig:
     refine: RefineConfig = DEFAULT_REFINE
     refine_mode: Literal["eq3", "eq2", "constant", "prior_only"] = "eq3"
     standoff: float = 0.10
+    first_scale: Literal["standoff", "photometric"] = "standoff"
     object_radius: float = 0.04
     tsdf_resolution: int = 512
     tsdf_truncation_voxels: float = 4.0
@@ -140,12 +167,14 @@ class PipelineConfig:
     drift: Literal["none", "incremental", "global", "incremental+global"] = "incremental"
     model_rounds: int = 3
     seed: int = 0
-    lost_views: Literal["skip", "odometry"] = "skip"
+    lost_views: Literal["skip", "odometry"] = "odometry"
     engine: Literal["auto", "step", "stages"] = "auto"
 
     def __post_init__(self):
         if self.lost_views not in ("skip", "odometry"):
             raise ValueError(f"PipelineConfig.lost_views must be 'skip' or 'odometry', got {self.lost_views!r}")
+        if self.first_scale not in ("standoff", "photometric"):
+            raise ValueError(f"PipelineConfig.first_scale must be 'standoff' or 'photometric', got {self.first_scale!r}")
         if self.engine not in ("auto", "step", "stages"):
             raise ValueError(f"PipelineConfig.engine must be 'auto', 'step' or 'stages', got {self.engine!r}")
         drifts = ("none", "incremental", "global", "incremental+global")

@@ -217,7 +217,9 @@ class Session:
                 T_feat = np.asarray(prev["T_world_cam"], np.float64) @ feat.T_dst_src
                 res = register.track(refined, self.K, ref, T_feat.astype(np.float32), config=cfg.tracker.icp,
                                      normals=np.asarray(out.normals, np.float32))
-                if int(res.code) == _SUCCESS:
+                # features may not move the pose further from the odometry than ICP may
+                far = source == "odometry" and register.pose_jump_exceeded(T_pred, np.asarray(res.T_world_cam), cfg.tracker.icp)
+                if int(res.code) == _SUCCESS and not far:
                     code, source = _SUCCESS, "features"
                     T = np.asarray(res.T_world_cam, np.float64)
                     refined = (float(res.scale) * refined).astype(np.float32)
@@ -339,6 +341,13 @@ class Session:
                 refined = self._standoff_scale(refined, np.asarray(normals), mask) * refined
             timings["refine"] += time.perf_counter() - t0
             depth_for_lights = refined
+        if (first and cfg.first_scale == "photometric" and cfg.refine_mode != "prior_only" and self.led_positions is not None
+                and isinstance(light_model, normals_mod.NearLights)):
+            t0 = time.perf_counter()
+            k = _step.first_view_photometric_scale_jit(jnp.asarray(images, jnp.float32), light_model._replace(
+                depth=jnp.asarray(refined, jnp.float32)), jnp.asarray(mask))
+            refined = (np.float32(k) * refined).astype(np.float32)
+            timings["refine"] += time.perf_counter() - t0
         if log_e is not None:
             self._log_e.append(log_e)
         if self.led_positions is None and centre is not None:

@@ -371,6 +371,16 @@ def _light_model(params: StepParams, state: StepState, set_scale, e_logmean, int
     return lights._replace(intensities=e_pooled.astype(jnp.float32)), log_e, e_logmean
 
 
+def first_view_photometric_scale(images, lights, mask):
+    """The first view's depth-scale correction (:func:`jmvps.depth.photometric_depth_scale` on
+    ``lights.depth``; 1 when its fit has no interior minimum). Shared by both engines."""
+    ps = depth_mod.photometric_depth_scale(images, lights, mask & (lights.depth > 0))
+    return jnp.where(ps.valid, ps.scale, 1.0).astype(jnp.float32)
+
+
+first_view_photometric_scale_jit = jax.jit(first_view_photometric_scale)
+
+
 def refine_view(cfg: PipelineConfig, prior_depth, normals, confidence, mask, K):
     """The refined depth of ``cfg.refine_mode`` (Eq. 3 or an ablation; the prior itself for
     ``"prior_only"``), float32."""
@@ -521,6 +531,11 @@ def _step_jit(params: StepParams, state: StepState, view: StepView):
     # the light model of the last pass (its depth is replaced wherever it is used below)
     lights = normals_mod.NearLights(params.led_positions, e_used, jnp.float32(cfg.led_mu), refined, K,
                                     jnp.float32(cfg.standoff))
+    if cfg.first_scale == "photometric" and cfg.refine_mode != "prior_only":
+        # the first stop's metric scale from the near-field light cue (after the stand-off's)
+        k = jax.lax.cond(first, lambda: first_view_photometric_scale(images, lights, mask), lambda: jnp.float32(1.0))
+        refined = (k * refined).astype(jnp.float32)
+        lights = lights._replace(depth=refined)
 
     # 5. registration: sim(3) ICP to the model, then the photometric scale and a rigid ICP
     ref = register.make_reference(model_depth, K, T_pred, model_normals)

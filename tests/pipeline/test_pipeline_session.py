@@ -10,7 +10,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from jmvps import io, pipeline, sim
+from jmvps import io, pipeline, register, sim
 
 
 @pytest.fixture(scope="module")
@@ -21,8 +21,12 @@ def tiny_capture():
     return sim.simulate_capture(mesh, cfg, seed=0)
 
 
+# the library's loose pose-jump gate and no odometry fallback: with the model-based prior the
+# first view's depth scale is poor, and sim(3) ICP moves the camera by more than the pipeline's
+# default odometry gate allows (3 deg / 1 cm) to make up for it; the gate has its own tests
 CONFIG = pipeline.PipelineConfig(lights="ground_truth", normals_method="least_squares", depth_prior="model",
-                                 tsdf_resolution=64, drift="none")
+                                 tsdf_resolution=64, drift="none", lost_views="skip",
+                                 tracker=register.TrackerConfig(icp=register.IcpConfig(estimate_scale=True)))
 
 
 def _run(capture, gt, out, **kw):
@@ -122,7 +126,6 @@ def test_session_rejects_bad_views(tiny_capture):
 
 def test_failed_registration_is_reported_and_not_fused(tiny_capture):
     capture, gt = tiny_capture
-    from jmvps import register
 
     cfg = dataclasses.replace(CONFIG, tracker=register.TrackerConfig(use_features=False))
     s = pipeline.Session(capture.K, capture.image_size, cfg)
