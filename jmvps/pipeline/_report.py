@@ -57,7 +57,7 @@ def evaluate_mesh(mesh, gt_mesh, *, gt_views=None, K=None, tau_mm=0.5, num_sampl
 
 
 def write_outputs(out: Path, session, mesh, gt, gt_by_name, skipped, *, wall_time, mesh_time, write_views=True,
-                  metric_samples: int = 200_000) -> dict:
+                  metric_samples: int = 200_000, nominal_by_name=None) -> dict:
     from .. import metrics
 
     out = Path(out)
@@ -107,6 +107,20 @@ def write_outputs(out: Path, session, mesh, gt, gt_by_name, skipped, *, wall_tim
                               max_translation_mm=float(pe.translation.max() * 1e3),
                               mean_rotation_deg=float(np.degrees(pe.rotation).mean()),
                               mean_translation_mm=float(pe.translation.mean() * 1e3))
+        # raw errors (no alignment: the world is the first stop's odometry frame, which a
+        # simulated capture starts at the truth) show drift as it accumulates; beside them the
+        # robot's odometry alone, the baseline registration has to beat
+        raw = dict(registered=T_est)
+        nominal = [None if nominal_by_name is None else nominal_by_name.get(r.name) for r in results]
+        if all(n is not None for n in nominal):
+            raw["odometry"] = np.stack([np.asarray(n, np.float64) for n in nominal])
+        for key, T in raw.items():
+            e = metrics.pose_errors(T, T_gt, mode="none")
+            report["pose"][f"raw_{key}"] = dict(rotation_deg=np.degrees(e.rotation).tolist(), translation_mm=(e.translation * 1e3).tolist(),
+                                              mean_rotation_deg=float(np.degrees(e.rotation).mean()),
+                                              mean_translation_mm=float(e.translation.mean() * 1e3),
+                                              last_rotation_deg=float(np.degrees(e.rotation[-1])),
+                                              last_translation_mm=float(e.translation[-1] * 1e3))
         ard, nmae, ard_prior = [], [], []
         for r, v in zip(results, gt_views):
             m = (r.depth > 0) & np.asarray(v.mask)
@@ -189,8 +203,13 @@ def _markdown(r: dict) -> str:
     if "pose" in r:
         p = r["pose"]
         lines += ["", f"- pose error: max {p['max_rotation_deg']:.3f}° / {p['max_translation_mm']:.3f} mm, "
-                      f"mean {p['mean_rotation_deg']:.3f}° / {p['mean_translation_mm']:.3f} mm (after trajectory alignment)",
-                  f"- depth ARD: refined {r['depth']['ard_refined']:.4f}, aligned prior {r['depth']['ard_prior']:.4f}",
+                      f"mean {p['mean_rotation_deg']:.3f}° / {p['mean_translation_mm']:.3f} mm (after trajectory alignment)"]
+        for key, label in (("raw_registered", "registered"), ("raw_odometry", "the robot's odometry alone")):
+            if key in p:
+                q = p[key]
+                lines.append(f"- raw pose error (no alignment), {label}: mean {q['mean_rotation_deg']:.3f}° / "
+                             f"{q['mean_translation_mm']:.3f} mm, last view {q['last_rotation_deg']:.3f}° / {q['last_translation_mm']:.3f} mm")
+        lines += [f"- depth ARD: refined {r['depth']['ard_refined']:.4f}, aligned prior {r['depth']['ard_prior']:.4f}",
                   f"- normal MAE: {r['normals']['mae_deg']:.2f}°, light direction error: {r['lights']['direction_error_deg']:.2f}°"]
     lines += ["", "## Time per view (s)", "", "| stage | first view | median of later views |", "| --- | --- | --- |"]
     for k, v in r["timing_per_view_s"].items():

@@ -89,7 +89,9 @@ def reconstruct(capture, out_dir, *, config: PipelineConfig = PipelineConfig(), 
     bar = tqdm(total=n_total, desc="reconstruct", unit="view", disable=not progress)
     bar.update(len(done))
     processed = 0
+    nominal_by_name = {}  # the robot's own poses, for the report's odometry-only error
     for view in views_iter:
+        nominal_by_name[view.name] = view.T_world_cam_nominal
         if view.name in done:
             continue
         if max_views is not None and processed >= max_views:
@@ -123,7 +125,7 @@ def reconstruct(capture, out_dir, *, config: PipelineConfig = PipelineConfig(), 
 
     report = write_outputs(out, session, mesh, gt, gt_by_name, skipped,
                            wall_time=time.perf_counter() - t_start, mesh_time=t_mesh, write_views=write_views,
-                           metric_samples=metric_samples)
+                           metric_samples=metric_samples, nominal_by_name=nominal_by_name)
     return ReconstructionResult(mesh, poses, [r.code for r in session.results], [r.name for r in session.results],
                                 skipped, report, session)
 

@@ -55,6 +55,17 @@ def test_reconstruct_tiny_capture(tiny_capture, full_run):
         m = r.depth > 0
         assert np.all(np.isfinite(r.depth)) and m.any()
     assert (out / "mesh.ply").is_file() and (out / "report.json").is_file()
+    # the report's raw pose errors (no alignment) of the registration and of the robot's odometry
+    from jmvps import metrics
+
+    T_gt = np.stack([v.T_world_cam for v in gt.views])
+    for key, T in (("raw_registered", res.poses), ("raw_odometry", np.stack([v.T_world_cam_nominal for v in capture.views]))):
+        want = metrics.pose_errors(T, T_gt, mode="none")
+        got = res.report["pose"][key]
+        np.testing.assert_allclose(got["rotation_deg"], np.degrees(want.rotation), atol=1e-9)
+        np.testing.assert_allclose(got["translation_mm"], want.translation * 1e3, atol=1e-9)
+    assert res.report["pose"]["raw_registered"]["rotation_deg"][0] < 1e-6  # the first stop starts at the truth
+    assert "raw pose error (no alignment), the robot's odometry alone" in (out / "report.md").read_text()
     # sanity, not accuracy (that is measured by the demo report and evaluate/eval_pipeline_views.py):
     # the mesh lies on the object (median distance to the true surface well below the object's 4 cm radius)
     import trimesh
