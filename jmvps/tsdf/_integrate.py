@@ -21,6 +21,18 @@ way. Fused attributes (normal, colour) are averaged only inside the band ``|sdf|
 their own weight. All shapes are static: the active list has ``active_capacity`` entries and the
 voxel update runs over chunks of ``chunk_blocks`` blocks in a loop whose trip count is the number
 of active blocks, so the cost follows the frame, not the volume.
+
+Speed (XLA:CPU): the loop body must not fuse a dynamic slice or a gather into the per-voxel
+arithmetic: such a fusion is compiled to scalar code (the chunk's projection, sliced from the
+block list in the same iteration, ran 8x slower than the same fusion outside the loop). So each
+chunk's slots, block corners and pixel features reach the loop body through the carry (sliced
+and gathered one iteration ahead) and every heavy fusion reads plain buffers; the active list
+is compacted without a scan of the block grid (``_compact``). Measured on the bunny (36 views,
+250^2, 512^3, ~2900 active blocks per frame, 2 cores at load ~8), against the previous
+software-pipelined loop in the same process: 36.1 -> 16.6 ms CPU per frame (median) for the
+defaults, 62.5 -> ~35 ms with ``fuse_normals``, bit-identical volumes; ``bench_tsdf.py``: 0.95x
+Open3D's VoxelBlockGrid wall time per frame (0.97x its CPU time), 2.05x with ``fuse_normals``.
+XLA:CPU's legacy emitters (``--xla_cpu_use_fusion_emitters=false``) make this loop slower (22 ms).
 """
 
 from __future__ import annotations
@@ -125,15 +137,34 @@ def _band_candidates(state: TsdfVolume, d, K, T_world_cam):
 
 
 def _compact(flags, size):
-    """Indices of the True entries of a 1-D bool array, in order, padded with -1 to ``size``."""
+    """Indices of the True entries of a 1-D bool array, in increasing order, padded with -1 to
+    ``size`` (the first ``size`` of them when there are more).
+
+    The flags are packed 32 to a word; output entry ``k`` takes the last non-empty word whose
+    first entry's rank is at most ``k`` (a running maximum over the output) and finds its bit by
+    a binary search in the word's population counts, so nothing of the flags' length is scanned
+    or scattered. On XLA:CPU for the 262144 blocks of a 512^3 grid: 0.6 ms, against 1.8 ms for
+    an int32 cumsum over the flags and a scatter of their ranks.
+    """
     n = flags.shape[0]
-    rows = 512 if n % 512 == 0 else 1
-    x = flags.astype(jnp.int32).reshape(rows, -1)
-    cs = jnp.cumsum(x, axis=1)
-    offset = jnp.cumsum(cs[:, -1]) - cs[:, -1]
-    rank = (cs + offset[:, None]).reshape(-1) - 1
-    pos = jnp.where(flags, rank, size)
-    return jnp.full((size,), -1, jnp.int32).at[pos].set(jnp.arange(n, dtype=jnp.int32), mode="drop")
+    words = -(-n // 32)
+    packed = jnp.pad(flags, (0, words * 32 - n)).reshape(words, 32).astype(jnp.uint32)
+    bits = jnp.sum(packed << jnp.arange(32, dtype=jnp.uint32), axis=1, dtype=jnp.uint32)  # entry 32 i + b: bit b
+    count = lax.population_count(bits).astype(jnp.int32)
+    upto = jnp.cumsum(count)  # True entries in words [0, i]
+    start = upto - count  # rank of word i's first True entry
+    marks = jnp.zeros((size,), jnp.int32).at[jnp.where(count > 0, start, size)].max(
+        jnp.arange(words, dtype=jnp.int32), mode="drop")
+    word = lax.cummax(marks)  # the word holding output entry k
+    k = jnp.arange(size, dtype=jnp.int32)
+    rank = k - start[word]  # rank of entry k among its word's True entries
+    w = bits[word]
+    pos = jnp.zeros((size,), jnp.uint32)
+    for step in (16, 8, 4, 2, 1):  # the largest pos with at most `rank` True bits below it
+        trial = pos + step
+        below = lax.population_count(w & ((jnp.uint32(1) << trial) - 1)).astype(jnp.int32)
+        pos = jnp.where(below <= rank, trial, pos)
+    return jnp.where(k < upto[-1], word * 32 + pos.astype(jnp.int32), -1)
 
 
 def active_blocks(state: TsdfVolume, depth, mask, K, T_world_cam):
@@ -190,19 +221,6 @@ def _local_offsets(B):
     return jnp.asarray(l, jnp.float32)
 
 
-def _project(X, K, H, W):
-    """Nearest pixel index ``v * W + u`` of camera-frame points ``(..., 3)``, -1 when the point is
-    behind the camera or outside the image (pixel-centre convention: ``u = floor(x + 0.5)``)."""
-    z = X[..., 2]
-    front = z > 1e-6
-    inv_z = 1.0 / jnp.where(front, z, 1.0)
-    y = X[..., 1] * inv_z
-    u = jnp.floor(K[0, 0] * X[..., 0] * inv_z + K[0, 1] * y + K[0, 2] + 0.5)
-    v = jnp.floor(K[1, 1] * y + K[1, 2] + 0.5)
-    inb = front & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
-    return jnp.where(inb, v * W + u, -1.0).astype(jnp.int32)
-
-
 def _depth_slope(d, valid, K, min_cos):
     """Local slope of a depth map: ``(H, W, 3)`` per pixel ``dD/du``, ``dD/dv`` and the distance
     scale ``c = |n . r|`` (``n`` the unit normal of the back-projected surface, ``r = K^-1 [u, v, 1]``),
@@ -243,65 +261,61 @@ def _depth_slope(d, valid, K, min_cos):
     return jnp.stack([gu, gv, c], -1)
 
 
-def _update_rows(cfg, rows, feats, X, K, mu, has_weight, frame_weight):
-    """Curless & Levoy update of a chunk of blocks.
+def _update_channels(cfg, old, fe, z, uf, vf, mu, has_weight, frame_weight):
+    """Curless & Levoy update of a chunk of blocks, one ``(CH, V)`` array per channel.
 
     Args:
-        rows: ``(CH, F, V)`` voxel channels before the update.
-        feats: ``(CH, V, P)`` image features at each voxel's pixel: depth (0 = none), then the
-            per-pixel weight when ``has_weight``, then the depth slope (``dD/du, dD/dv, c``) when
-            ``cfg.depth_slope``, then the attributes.
-        X: ``(CH, V, 3)`` voxel centres in the camera frame.
-        K: ``(3, 3)`` intrinsics.
+        old: the ``F`` voxel channels before the update (tsdf, weight, then attr_weight and the
+            attributes when fused), each ``(CH, V)``.
+        fe: the ``P`` image features at each voxel's nearest pixel, each ``(CH, V)``: depth
+            (0 = none), then the per-pixel weight when ``has_weight``, then the depth slope
+            (``dD/du, dD/dv, c``) when ``cfg.depth_slope``, then the attributes.
+        z: ``(CH, V)`` voxel depth in the camera frame; ``uf, vf``: its sub-pixel position
+            (used with ``cfg.depth_slope``).
         frame_weight: the scalar weight of the frame when there is no per-pixel weight.
 
     Returns:
-        ``(CH, F, V)`` updated channels.
+        The ``F`` updated channels, each ``(CH, V)``.
     """
-    d = feats[..., 0] if feats.ndim == 3 else feats
-    z = X[..., 2]
+    d = fe[0]
     if cfg.depth_slope:
         # The depth at the voxel's sub-pixel position (first order from its nearest pixel), and
         # the projective distance scaled to the distance normal to the local plane.
-        inv_z = 1.0 / jnp.where(z > 1e-6, z, 1.0)
-        y = X[..., 1] * inv_z
-        uf = K[0, 0] * X[..., 0] * inv_z + K[0, 1] * y + K[0, 2]
-        vf = K[1, 1] * y + K[1, 2]
         k = 1 + has_weight
-        gu, gv, scale = feats[..., k], feats[..., k + 1], feats[..., k + 2]
+        gu, gv, scale = fe[k], fe[k + 1], fe[k + 2]
         du, dv = uf - jnp.floor(uf + 0.5), vf - jnp.floor(vf + 0.5)
         sdf = (d + gu * du + gv * dv - z) * scale
         upd = (d > 0) & (scale > 0) & (sdf > -mu)
     else:
         sdf = d - z
         upd = (d > 0) & (sdf > -mu)
-    w = jnp.where(upd, feats[..., 1] if has_weight else frame_weight, 0.0)
+    w = jnp.where(upd, fe[1] if has_weight else frame_weight, 0.0)
     if cfg.full_weight_voxels < cfg.truncation_voxels:
         w = jnp.where(sdf > -mu * (cfg.full_weight_voxels / cfg.truncation_voxels), w, cfg.behind_weight * w)
     if cfg.front_weight < 1:
         w = jnp.where(sdf > 0, cfg.front_weight * w, w)
     val = jnp.minimum(sdf / mu, 1.0)
-    T_old, W_old = rows[:, 0], rows[:, 1]
+    T_old, W_old = old[0], old[1]
     W_sum = W_old + w
     T_new = jnp.where(upd, (W_old * T_old + w * val) / jnp.where(upd, W_sum, 1.0), T_old)
     out = [T_new, jnp.minimum(W_sum, cfg.max_weight)]
     if cfg.num_attributes:
         wa = jnp.where(sdf < mu, w, 0.0)
-        A_old = rows[:, 2]
+        A_old = old[2]
         A_sum = A_old + wa
         frac = jnp.where(wa > 0, wa / jnp.where(wa > 0, A_sum, 1.0), 0.0)
         out.append(jnp.minimum(A_sum, cfg.max_weight))
         first = 1 + has_weight + 3 * cfg.depth_slope
         for a in range(cfg.num_attributes):
-            old = rows[:, 3 + a]
-            out.append(old + frac * (feats[..., first + a] - old))
-    return jnp.stack(out, axis=1)
+            o = old[3 + a]
+            out.append(o + frac * (fe[first + a] - o))
+    return out
 
 
 def _integrate_impl(state: TsdfVolume, depth, mask, K, T_world_cam, weight, normals, colours):
     cfg = state.config
     H, W = depth.shape
-    B, CH, C = cfg.block_size, cfg.chunk_blocks, cfg.capacity
+    B, CH, C, F = cfg.block_size, cfg.chunk_blocks, cfg.capacity, cfg.num_channels
     mu = state.truncation
     ok = pose_is_rigid(T_world_cam)
     T_safe = jnp.where(ok, T_world_cam, jnp.eye(4, dtype=jnp.float32))
@@ -314,60 +328,68 @@ def _integrate_impl(state: TsdfVolume, depth, mask, K, T_world_cam, weight, norm
     state, slots, coords, refused = _allocate(state, ids)
     n_active = jnp.minimum(n_touched, cfg.active)
 
-    # Per-pixel features gathered once per voxel: depth, (weight), (normal in world, colour).
+    # Per-pixel features, one row of the table each (column H * W: no data): depth, (weight),
+    # (depth slope), (normal in world, colour).
     has_weight = weight.ndim == 2
     frame_weight = jnp.where(valid.any(), jnp.max(w_img), 0.0) if not has_weight else None
-    feats = [d[..., None]]
+    cols = [d[None]]
     if has_weight:
-        feats.append(w_img[..., None])
+        cols.append(w_img[None])
     if cfg.depth_slope:
-        feats.append(_depth_slope(d, valid, K, cfg.min_cos))
+        cols.append(jnp.moveaxis(_depth_slope(d, valid, K, cfg.min_cos), -1, 0))
     if normals is not None:
-        feats.append(_rotate(normals, T_safe[:3, :3].T))
+        cols.append(jnp.moveaxis(_rotate(normals, T_safe[:3, :3].T), -1, 0))
     if colours is not None:
-        feats.append(colours)
-    feats = jnp.concatenate(feats, -1).reshape(H * W, -1)
-    feats = jnp.concatenate([feats, jnp.zeros((1, feats.shape[1]), feats.dtype)])  # row -1: no data
-    if feats.shape[1] == 1:
-        feats = feats[:, 0]  # a plain vector gathers faster than (N, 1) rows
+        cols.append(jnp.moveaxis(colours, -1, 0))
+    table = jnp.concatenate(cols).reshape(-1, H * W)
+    P = table.shape[0]
+    table = jnp.concatenate([table, jnp.zeros((P, 1), table.dtype)], 1)
 
     R_cw, t_cw = _camera_from_world(T_safe)
     vs = state.voxel_size
-    off_cam = _rotate((_local_offsets(B) + 0.5) * vs, R_cw.T)  # (V, 3)
-    base_cam = _rotate(state.origin + coords.astype(jnp.float32) * (B * vs), R_cw.T) + t_cw  # (A, 3)
-    n_pad = -(-cfg.active // CH) * CH + 2 * CH  # room for the pipeline's look-ahead
+    off = _rotate((_local_offsets(B) + 0.5) * vs, R_cw.T)  # (V, 3) voxel offsets in its block
+    base = _rotate(state.origin + coords.astype(jnp.float32) * (B * vs), R_cw.T) + t_cw  # (A, 3)
+    n_pad = -(-cfg.active // CH) * CH + 2 * CH  # room for the loop's look-ahead
     slots = jnp.concatenate([slots, jnp.full((n_pad - cfg.active,), C, jnp.int32)])
-    base_cam = jnp.concatenate([base_cam, jnp.zeros((n_pad - cfg.active, 3), jnp.float32)])
+    base = jnp.concatenate([base, jnp.zeros((n_pad - cfg.active, 3), jnp.float32)])
+    fx, fy, skew, cx, cy = K[0, 0], K[1, 1], K[0, 1], K[0, 2], K[1, 2]
 
-    def X_of(c):
-        return lax.dynamic_slice_in_dim(base_cam, c * CH, CH)[:, None, :] + off_cam[None]
+    def chunk(a, c):
+        return lax.dynamic_slice_in_dim(a, c * CH, CH)
 
-    def slots_of(c):
-        return lax.dynamic_slice_in_dim(slots, c * CH, CH)
+    def project(b):
+        """Depth and sub-pixel position of the voxels of blocks at camera-frame corners ``b`` (CH, 3)."""
+        x, y, z = (b[:, k:k + 1] + off[None, :, k] for k in range(3))
+        inv_z = 1.0 / jnp.where(z > 1e-6, z, 1.0)
+        yn = y * inv_z
+        return z, fx * x * inv_z + skew * yn + cx, fy * yn + cy
 
-    # A three-stage software pipeline over chunks of blocks: project chunk c+2, gather the
-    # pixels and voxel rows of chunk c+1, update chunk c. Carrying the gathered arrays through
-    # the loop keeps every gather in its own XLA fusion; fused into the arithmetic, a gather
-    # makes XLA:CPU emit scalar code, about 5x slower.
+    def features(b):
+        """The table rows at each voxel's nearest pixel (pixel-centre convention ``u = floor(x + 0.5)``;
+        behind the camera or outside the image: the no-data row)."""
+        z, uf, vf = project(b)
+        u, v = jnp.floor(uf + 0.5), jnp.floor(vf + 0.5)
+        inb = (z > 1e-6) & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
+        pix = jnp.where(inb, v * W + u, H * W).astype(jnp.int32)
+        return [table[k][pix] for k in range(P)]
+
+    # Chunk c's slots and block corners and its pixel features come into iteration c through
+    # the loop carry (sliced / gathered in iteration c - 1): an operand computed in the same
+    # iteration would be fused into the arithmetic, and XLA:CPU emits scalar (unvectorised)
+    # code for a fusion with a dynamic slice or a gather (module docstring, "Speed").
     def body(c, carry):
-        pool, surface, pix_next, feats_c, rows_c = carry
-        feats_next = feats[pix_next]
-        rows_new = _update_rows(cfg, rows_c, feats_c, X_of(c), K, mu, has_weight, frame_weight)
-        pool = pool.at[slots_of(c)].set(rows_new, mode="drop")
-        in_band = jnp.any((rows_new[:, 1] > 0) & (rows_new[:, 0] < 1.0), axis=-1)
-        surface = surface.at[slots_of(c)].set(in_band, mode="drop")
-        rows_next = jnp.take(pool, slots_of(c + 1), axis=0, mode="clip")
-        pix_after = _project(X_of(c + 2), K, H, W)
-        return pool, surface, pix_after, feats_next, rows_next
+        pool, surface, s_c, b_c, fe_c, s_n, b_n = carry
+        rows = jnp.take(pool, s_c, axis=0, mode="clip")
+        fe_n = features(b_n)
+        z, uf, vf = project(b_c)
+        out = _update_channels(cfg, [rows[:, k] for k in range(F)], fe_c, z, uf, vf, mu, has_weight, frame_weight)
+        pool = pool.at[s_c].set(jnp.stack(out, axis=1), mode="drop")
+        in_band = jnp.any((out[1] > 0) & (out[0] < 1.0), axis=-1)
+        surface = surface.at[s_c].set(in_band, mode="drop")
+        return pool, surface, s_n, b_n, fe_n, chunk(slots, c + 2), chunk(base, c + 2)
 
-    pool = state.voxels
-    carry = (
-        pool,
-        state.block_surface,
-        _project(X_of(1), K, H, W),
-        feats[_project(X_of(0), K, H, W)],
-        jnp.take(pool, slots_of(0), axis=0, mode="clip"),
-    )
+    b0 = chunk(base, 0)
+    carry = (state.voxels, state.block_surface, chunk(slots, 0), b0, features(b0), chunk(slots, 1), chunk(base, 1))
     n_chunks = (n_active + CH - 1) // CH
     pool, surface = lax.fori_loop(0, n_chunks, body, carry)[:2]
 

@@ -110,8 +110,11 @@ def _active_set(state, depth, mask, K, T):
     return set(ids[ids >= 0].tolist()), int(count)
 
 
-def test_sparse_equals_dense_reference_on_random_depths(asym_camera):
-    state = _volume(32)
+@pytest.mark.parametrize("chunk_blocks", [128, 3])
+def test_sparse_equals_dense_reference_on_random_depths(asym_camera, chunk_blocks):
+    # chunk_blocks=3: a frame's ~20-40 active blocks run through many iterations of the chunk
+    # loop (its look-ahead carry and the padded tail); 128: one chunk.
+    state = _volume(32, chunk_blocks=chunk_blocks)
     frames, actives = [], []
     for k, angle in enumerate([0.0, 0.35, 0.7]):
         K, H, W, T = _camera(asym_camera, angle)
@@ -308,8 +311,9 @@ def test_shape_errors_name_the_shapes(asym_camera):
         tsdf.init(BOUNDS, 60)
 
 
-def test_fused_attributes_are_weighted_averages_in_the_band():
-    state = _volume(64, fuse_normals=True, colour_channels=3)
+@pytest.mark.parametrize("chunk_blocks", [128, 5])
+def test_fused_attributes_are_weighted_averages_in_the_band(chunk_blocks):
+    state = _volume(64, fuse_normals=True, colour_channels=3, chunk_blocks=chunk_blocks)
     K = np.array([[60.0, 0, 23.5], [0, 55.0, 17.5], [0, 0, 1]])
     T = look_at([0.0, 0.0, 0.1], [0.0, 0.0, 0.0], up=(0.0, 1.0, 0.0))
     depth = np.full((36, 48), 0.1, np.float32)
@@ -361,3 +365,14 @@ def test_touch_stride_activates_a_subset(asym_camera):
     sub[::4, ::4] = mask[::4, ::4]
     expected, _ = _active_set(_volume(64), depth, sub, K, T)
     assert strided == expected and strided < full
+
+
+@pytest.mark.parametrize("n, size, p", [(4096, 512, 0.05), (4096, 64, 0.5), (100, 128, 0.3), (96, 96, 1.0), (64, 16, 0.0)])
+def test_compact_lists_the_true_entries_in_order(n, size, p):
+    from jmvps.tsdf._integrate import _compact
+
+    flags = np.random.default_rng(n + size).random(n) < p
+    expected = np.full(size, -1)
+    first = np.flatnonzero(flags)[:size]  # more True entries than size: the first size of them
+    expected[:len(first)] = first
+    np.testing.assert_array_equal(np.asarray(jax.jit(_compact, static_argnums=1)(jnp.asarray(flags), size)), expected)
