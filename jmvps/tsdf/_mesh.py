@@ -28,6 +28,16 @@ from ._volume import TsdfVolume
 __all__ = ["extract_mesh", "export_ply"]
 
 
+def _host_rows(x, n, bucket):
+    """``x[:n]`` on the host: a zero-copy view of an array on the CPU (the device slice of a 512^3
+    pool took 70 ms of the 0.23 s assembly on the bunny), else ``x[:bucket]`` copied over."""
+    try:
+        on_cpu = all(device.platform == "cpu" for device in x.devices())
+    except AttributeError:
+        on_cpu = False
+    return np.asarray(x)[:n] if on_cpu else np.asarray(x[:bucket])[:n]
+
+
 def _assemble_cubes(state: TsdfVolume):
     """Host copies of every allocated block's cube: ``(n, B+1, B+1, B+1)`` TSDF and weight (the
     block's voxels plus the first layer of its +x/+y/+z neighbours; weight 0 where a neighbour is
@@ -36,8 +46,8 @@ def _assemble_cubes(state: TsdfVolume):
     B, G = cfg.block_size, cfg.grid_blocks
     n = int(state.num_blocks)
     bucket = min(cfg.capacity, 1 << int(np.ceil(np.log2(max(n, 1)))))  # few distinct slice shapes
-    vox = np.asarray(state.voxels[:bucket, :2])[:n].reshape(n, 2, B, B, B)
-    coords = np.asarray(state.block_coords[:bucket])[:n].astype(np.int64)
+    vox = _host_rows(state.voxels, n, bucket)[:, :2].reshape(n, 2, B, B, B)
+    coords = _host_rows(state.block_coords, n, bucket).astype(np.int64)
     index = np.asarray(state.block_index)
     cube = np.zeros((2, n, B + 1, B + 1, B + 1), np.float32)
     cube[0] = 1.0
@@ -100,26 +110,21 @@ def _skimage_cubes(tsdf, observed, coords, B, R):
     # A cell (lower corner c) is meshed iff its 8 corners are observed; skimage reads the mask
     # at the cell's upper corner c + 1, which is always inside the tile, so cells that would
     # straddle two tiles are never meshed.
-    cell = observed[:, :-1, :-1, :-1].copy()
-    for dx in (0, 1):
-        for dy in (0, 1):
-            for dz in (0, 1):
-                if dx or dy or dz:
-                    cell &= observed[:, dx:dx + B, dy:dy + B, dz:dz + B]
-    mask = np.zeros_like(observed)
-    mask[:, 1:, 1:, 1:] = cell
+    cell = observed[:, :-1] & observed[:, 1:]  # all 8 corners, one axis at a time
+    cell = cell[:, :, :-1] & cell[:, :, 1:]
+    cell = cell[:, :, :, :-1] & cell[:, :, :, 1:]
     T = B + 1
     # Tiles sit on an m x m x m lattice (not in one long row) so that float32 vertex positions
-    # keep ~1e-5 voxel precision; empty lattice places are masked out.
+    # keep ~1e-5 voxel precision; empty lattice places are masked out. Written straight through
+    # a (m, m, m, T, T, T) view of the lattice volume (no tile array, no transposed copy).
     m = int(np.ceil(n ** (1.0 / 3.0) - 1e-9))
     while m**3 < n:
         m += 1
-    volume = np.ones((m**3, T, T, T), np.float32)
-    volume[:n] = np.where(observed, tsdf, 1.0)
-    cells = np.zeros((m**3, T, T, T), bool)
-    cells[:n] = mask
-    volume = volume.reshape(m, m, m, T, T, T).transpose(0, 3, 1, 4, 2, 5).reshape(m * T, m * T, m * T)
-    cells = cells.reshape(m, m, m, T, T, T).transpose(0, 3, 1, 4, 2, 5).reshape(m * T, m * T, m * T)
+    place = np.unravel_index(np.arange(n), (m, m, m))
+    volume = np.ones((m * T,) * 3, np.float32)
+    volume.reshape(m, T, m, T, m, T).transpose(0, 2, 4, 1, 3, 5)[place] = np.where(observed, tsdf, 1.0)
+    cells = np.zeros((m * T,) * 3, bool)
+    cells.reshape(m, T, m, T, m, T).transpose(0, 2, 4, 1, 3, 5)[place + (slice(1, None),) * 3] = cell
     verts, faces, normals, _ = marching_cubes(volume, 0.0, mask=cells)
     lattice = np.floor(verts / T).astype(np.int64)
     tile = (lattice[:, 0] * m + lattice[:, 1]) * m + lattice[:, 2]
