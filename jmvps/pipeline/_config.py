@@ -75,6 +75,19 @@ class PipelineConfig:
             so that the normals decide the shape and the prior its scale and the low-confidence
             regions; ``RefineConfig()`` is the paper's Eq. 3 exactly); ``refine_mode`` picks the ablation (``"eq3"``, ``"eq2"``,
             ``"constant"``, ``"prior_only"``).
+        drop_edge_islands: give depth 0 (not registered, not fused, left out of the first view's
+            stand-off centre) to the mask regions that depth edges cut off from the rest of their
+            mask component: surface seen through a gap (a window, between legs), which neither
+            Eq. 3 nor the prior can place. The edges come from the LED ring's cast shadows
+            (:func:`jmvps.refine.shadow_edge_islands`, multi-flash depth edges); the views that
+            see those surfaces directly fuse them. Measured on the glossy beetle (see-through
+            windows), Table-1 protocol (250 px, 36 views, S = 10): F 0.108 -> 0.142 without drift
+            correction, 0.083 -> 0.151 with the incremental one; Chamfer 2.61 -> 2.27 mm; ARD of the
+            fused views 0.071 -> 0.033; first-view scale 0.906 -> 0.932; 93 % of the mask pixels
+            kept, 19 instead of 21 views registered (at 75675f1's defaults, lost views fused at
+            the odometry: F 0.059 -> 0.079, Chamfer 4.28 -> 4.62 mm, ARD 0.119 -> 0.096). Matte
+            sculpture (128 px, 13 views): 99.99 % kept, ARD 0.0408 either way. Cost: within the
+            noise of the per-view step (~1.9 s under load; the islands alone 25-60 ms at 250 px).
         standoff: distance (metres) from the camera to the object's centre at the first stop,
             used for the metric alignment of the first view (the robot's known stand-off).
         first_scale: where the first view's metric depth scale comes from (every later view takes
@@ -155,6 +168,7 @@ class PipelineConfig:
     depth_prior: Literal["depthnet", "model"] = "depthnet"
     refine: RefineConfig = DEFAULT_REFINE
     refine_mode: Literal["eq3", "eq2", "constant", "prior_only"] = "eq3"
+    drop_edge_islands: bool = True
     standoff: float = 0.10
     first_scale: Literal["standoff", "photometric"] = "standoff"
     object_radius: float = 0.04

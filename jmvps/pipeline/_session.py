@@ -317,11 +317,14 @@ class Session:
         valid_model = None if model_depth is None else (mask & (model_depth > 0) & np.isfinite(model_depth))
         first = model_depth is None and inv_prior is not None
         realign = inv_prior is not None
+        islands = None
         # the first view also re-aligns its prior each time (shape from the normals, which
         # depend on the depth): 3 passes bring the ARD from ~0.06 to ~0.011 on the sculpture
         for it in range(max(1, cfg.light_iterations) + (1 if first else 0)):
             t0 = time.perf_counter()
             light_model, centre, log_e = self._light_model(dirs, ints, depth_for_lights, mask, images)
+            if cfg.drop_edge_islands and islands is None:
+                islands = self._edge_islands(images, mask, light_model)
             kw = dict(method=cfg.normals_method, K=self.K)
             if cfg.normals_method != "least_squares":
                 kw.update(num_samples=cfg.num_samples, net=self.models.normals)
@@ -335,6 +338,8 @@ class Session:
                     inv_prior, np.asarray(normals), np.asarray(confidence), mask, self.K, self._first_distance(),
                     reference_depth=None if first else model_depth, reference_mask=None if first else valid_model)
             refined = self._refine(prior_depth, normals, confidence, mask)
+            if islands is not None:  # not in the stand-off centre, not registered, not fused
+                refined = np.where(islands, 0.0, refined).astype(np.float32)
             if first and cfg.refine_mode != "prior_only":
                 # Eq. 3 with a small prior weight keeps the shape of the normals but not exactly the
                 # prior's scale: put the object's centre back at the stand-off
@@ -558,6 +563,14 @@ class Session:
             return np.asarray(prior_depth, np.float32)
         out = _step.refine_view(self.config, jnp.asarray(prior_depth), normals, confidence, jnp.asarray(mask), self.K)
         return np.asarray(_block(out), np.float32)
+
+    def _edge_islands(self, images, mask, lights):
+        """``(H, W)`` bool: the mask islands behind the LEDs' cast-shadow depth edges
+        (:func:`jmvps.refine.shadow_edge_islands`), with the light model's LED positions (known or
+        estimated; a distant model's directions)."""
+        P = lights.positions if isinstance(lights, normals_mod.NearLights) else lights.directions
+        return np.asarray(refine.shadow_edge_islands(jnp.asarray(images, jnp.float32), jnp.asarray(mask),
+                                                     jnp.asarray(P, jnp.float32), jnp.asarray(self.K, jnp.float32)))
 
     def _init_volume(self, depth, mask, T):
         cfg = self.config

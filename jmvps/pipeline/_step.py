@@ -504,6 +504,8 @@ def _step_jit(params: StepParams, state: StepState, view: StepView):
         net = normals_mod.Pretrained(name, module, params.normals, meta)
     depth_for_lights = jnp.where(valid_model, model_depth, prior_depth)
     passes = max(1, cfg.light_iterations)
+    if cfg.drop_edge_islands:
+        islands = refine.shadow_edge_islands(images, mask, params.led_positions, K)
 
     def one_pass(i, carry):
         depth_l, prior, _, _, _, e_logmean, _ = carry
@@ -515,6 +517,8 @@ def _step_jit(params: StepParams, state: StepState, view: StepView):
         prior = depth_mod.align_with_normals(inv, normals, conf, mask, K, cfg.standoff, reference_depth=model_depth,
                                              reference_mask=valid_model)[0].astype(jnp.float32)
         refined = refine_view(cfg, prior, normals, conf, mask, K)
+        if cfg.drop_edge_islands:  # not in the stand-off centre, not registered, not fused
+            refined = jnp.where(islands, 0.0, refined)
         if cfg.refine_mode != "prior_only":
             c = lights_mod.object_centre_traced(jnp.where(mask, refined, 0.0), K, normals)
             dist = jnp.linalg.norm(c)
