@@ -111,6 +111,8 @@ def main(argv=None):
     ap.add_argument("--cnnps-pixels", type=int, default=2048)
     ap.add_argument("--cnnps-full", action="store_true")
     ap.add_argument("--out", default="benchmarks/results/normals.json")
+    ap.add_argument("--compare-weights", default=None,
+                    help="also time the sparse net with sparsenet.{msgpack,json} from this directory (e.g. older weights), side by side")
     ap.add_argument("--stages", action="store_true", help="time the per-view normals / depth-prior calls (see above)")
     args = ap.parse_args(argv)
     if args.stages:
@@ -137,6 +139,12 @@ def main(argv=None):
     rows.append(("least_squares", P, _time(run("least_squares"), args.repeats)))
     rows.append((f"sparse S={S} shared masks", P, _time(run("sparse"), args.repeats)))
     rows.append((f"sparse S={S} per-pixel masks", P, _time(run("sparse", shared_masks=False), args.repeats)))
+    if args.compare_weights:
+        from jmvps.normals import load_pretrained
+
+        other = load_pretrained("sparsenet", args.compare_weights)
+        rows.append((f"sparse S={S} shared masks ({args.compare_weights})", P, _time(run("sparse", net=other), args.repeats)))
+        rows.append((f"sparse S={S} shared masks (again, shipped)", P, _time(run("sparse"), args.repeats)))
     sub = np.zeros_like(mask)
     sub.flat[np.flatnonzero(mask)[: args.cnnps_pixels]] = True
     t_sub = _time(run("cnnps", sub, chunk_size=2048), max(1, args.repeats // 2))
@@ -155,6 +163,7 @@ def main(argv=None):
                 "image_size": list(mask.shape),
                 "object_pixels": P,
                 "num_samples": S,
+                "load": list(os.getloadavg()),
                 "results": [{"estimator": n, "pixels": p, "seconds_per_view": round(t, 4)} for n, p, t in rows],
             },
             indent=2,

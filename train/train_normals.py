@@ -30,9 +30,15 @@ def main(argv=None):
     ap.add_argument("--val-num", type=int, default=None)
     ap.add_argument("--family-probs", nargs=3, type=float, default=None, metavar=("DIFFUSE", "GLOSSY", "METALLIC"),
                     help="mix of the training materials' families (default: that of default_data_config)")
+    ap.add_argument("--full-ring-prob", type=float, default=None,
+                    help="probability a ring sample fires all 8 LEDs (the rig's default; default 0: 3-8 uniform)")
+    ap.add_argument("--samples-per-material", type=int, default=None,
+                    help="samples sharing one material (and the context net's brightness reference)")
     ap.add_argument("--width", type=int, default=None, help="sparsenet: set-encoder width")
     ap.add_argument("--hidden", type=int, default=None, help="sparsenet: trunk output width")
     ap.add_argument("--head-hidden", type=int, default=None, help="sparsenet: MC-dropout head width")
+    ap.add_argument("--context", action="store_true",
+                    help="sparsenet: the trunk also reads the pixel's brightness relative to the view's median (SparsePSNet.context)")
     ap.add_argument("--init", default=None, help="directory of <model>.msgpack/.json to fine-tune from (same arch)")
     ap.add_argument("--rotations", type=int, default=1, help="sparsenet: test-time rotations stored in its meta (validated with them)")
     ap.add_argument("--seed", type=int, default=0)
@@ -52,11 +58,17 @@ def main(argv=None):
         data = dataclasses.replace(data, kind_probs=(1.0 - args.dense_fraction, args.dense_fraction))
     if args.family_probs is not None:
         data = dataclasses.replace(data, family_probs=tuple(args.family_probs))
+    if args.samples_per_material is not None:
+        data = dataclasses.replace(data, samples_per_material=args.samples_per_material)
+    if args.full_ring_prob is not None:
+        data = dataclasses.replace(data, full_ring_prob=args.full_ring_prob)
     log = lambda s: print(s, flush=True)  # noqa: E731
     log(f"command: {' '.join(sys.argv)}")
     arch = {k: v for k, v in (("width", args.width), ("hidden", args.hidden), ("head_hidden", args.head_hidden)) if v is not None}
+    if args.context:
+        arch["context"] = True
     if arch and args.model != "sparsenet":
-        ap.error("--width/--hidden/--head-hidden apply to sparsenet only")
+        ap.error("--width/--hidden/--head-hidden/--context apply to sparsenet only")
     init = load_pretrained(args.model, args.init) if args.init else None
     net, _ = train_network(args.model, config, data, arch=arch or None, log=log, val_num=args.val_num, init=init, rotations=args.rotations)
     net.meta["command"] = "python train/train_normals.py " + " ".join(sys.argv[1:])

@@ -32,6 +32,8 @@ from typing import NamedTuple, Optional
 
 import numpy as np
 
+from ._sparse import LEVEL_PERCENTILE, lower_quantile_np
+
 __all__ = ["TrainDataConfig", "ObservationBatch", "sample_observations", "ring_light_vectors", "lambertian_shade"]
 
 
@@ -53,8 +55,12 @@ class TrainDataConfig:
         exposure: range of ``exposure * albedo`` (diffuse level at full scale) before clipping.
         shadow_prob: probability an observation is a cast shadow.
         ambient: range of the ambient level relative to the diffuse level.
-        samples_per_material: samples sharing one random material (vectorised shading).
+        samples_per_material: samples sharing one random material (vectorised shading; also the
+            group over which ``level``, the context net's brightness reference, is taken).
         holdout_radius: train materials closer than this to a preset are rejected.
+        full_ring_prob: probability that a ``ring`` sample fires all ``ring_leds`` LEDs (the
+            rig's default capture) instead of a uniform ``min_lights..max_lights`` count; 0 (the
+            default) draws no extra random numbers, so older data configs reproduce exactly.
         family_probs: probabilities of the diffuse / glossy / metallic families among the
             ``train`` materials (each drawn by rejection from ``jmvps.sim.random_material``);
             None = that function's own mix (0.4 / 0.4 / 0.2).
@@ -82,6 +88,7 @@ class TrainDataConfig:
     holdout_radius: float = 0.1
     use_sim: bool = True
     family_probs: Optional[tuple[float, float, float]] = None
+    full_ring_prob: float = 0.0
 
 
 class ObservationBatch(NamedTuple):
@@ -93,6 +100,10 @@ class ObservationBatch(NamedTuple):
         valid: ``(B, L)`` bool (False = padding).
         normals: ``(B, 3)`` float32 ground-truth unit normals (``n_z > 0``).
         family: ``(B,)`` int8 material family (0 diffuse, 1 glossy, 2 metallic).
+        level: ``(B,)`` float32 relative brightness: ``max_k obs_k`` over the lower
+            ``_sparse.LEVEL_PERCENTILE`` quantile of that maximum among the ``samples_per_material``
+            samples sharing the sample's material (the stand-in for a view's pixels;
+            ``_sparse.brightness_level``).
     """
 
     obs: np.ndarray
@@ -100,6 +111,7 @@ class ObservationBatch(NamedTuple):
     valid: np.ndarray
     normals: np.ndarray
     family: np.ndarray
+    level: np.ndarray
 
 
 def lambertian_shade(normals, view_dirs, light_dirs, albedo, material=None, light_intensities=None):
@@ -156,6 +168,8 @@ def ring_light_vectors(rng: np.random.Generator, n: int, config: TrainDataConfig
     g = g / g.mean(axis=1, keepdims=True)
     # fired subset: evenly spread (as jmvps.sim.select_leds) half of the time, else random
     count = rng.integers(c.min_lights, c.max_lights + 1, n)
+    if c.full_ring_prob > 0:
+        count = np.where(rng.uniform(size=n) < c.full_ring_prob, min(c.ring_leds, c.max_lights), count)
     order = np.argsort(rng.uniform(size=(n, c.ring_leds)), axis=1)
     even = (np.floor(np.arange(c.ring_leds)[None] * c.ring_leds / np.maximum(count[:, None], 1) + 0.5).astype(int)) % c.ring_leds
     even = (even + rng.integers(0, c.ring_leds, n)[:, None]) % c.ring_leds
@@ -255,6 +269,7 @@ def sample_observations(rng: np.random.Generator, n: int, config: TrainDataConfi
     valid = np.zeros((n, L), bool)
     normals = _sample_normals(rng, n)
     family = np.zeros(n, np.int8)
+    level = np.ones(n, np.float32)
     v = np.broadcast_to(np.array([0.0, 0.0, 1.0]), (c.samples_per_material, 3))
     for start in range(0, n, c.samples_per_material):
         sl = slice(start, min(n, start + c.samples_per_material))
@@ -287,4 +302,8 @@ def sample_observations(rng: np.random.Generator, n: int, config: TrainDataConfi
         dirs[sl] = np.where(ok[..., None], _perturb_dirs(rng, d, c.direction_error_deg), 0.0)
         valid[sl] = ok
         family[sl] = fam
-    return ObservationBatch(obs, dirs, valid, normals.astype(np.float32), family)
+        omax = obs[sl].max(axis=1)
+        ref = lower_quantile_np(omax, LEVEL_PERCENTILE)  # as estimate_normals takes it over a view
+        if ref is not None:
+            level[sl] = np.where(omax > 0, omax / ref, 1.0)
+    return ObservationBatch(obs, dirs, valid, normals.astype(np.float32), family, level)

@@ -23,6 +23,11 @@ Pipeline per view (paper Sec. 3.2 (i); DESIGN.md "MC dropout"):
 
 4. normals rotated back to the camera frame, scattered into ``(H, W, 3)``.
 
+A sparse net with ``context`` (``SparsePSNet.context``; an option, the shipped weights have none) also reads each pixel's
+brightness relative to the view: ``max_k m_k`` over its lower 95th percentile among the mask's
+pixels (``masked_lower_quantile``), taken in the least-squares pass (gated) or in a cheap first
+pass over the chunks (ungated), so the program's shapes still do not depend on the mask.
+
 Confidence of the networks: ``Lambda = exp(-mean_s angle(n_s, n_mean) / sigma0)`` (``sigma0``
 from the model's metadata, calibrated on held-out data), set to 0 where fewer than three lit
 observations exist (the least-squares validity test); for the gated sparse estimator, pixels kept
@@ -44,10 +49,18 @@ from ._dropout import DropoutContext, mc_summary, seed_from_key
 from ._least_squares import LeastSquaresConfig, least_squares_pixels
 from ._lights import DistantLights, Lights, NearLights, check_lights, pixel_lights, view_rotations
 from ._obsmap import observation_maps, rotate_about_view_axis
-from ._sparse import sparse_features
+from ._sparse import LEVEL_PERCENTILE, brightness_level, sparse_features
 from ._weights import Pretrained, _module, load_pretrained
 
-__all__ = ["METHODS", "DEFAULT_METHOD", "DEFAULT_LS_GATE", "estimate_normals", "estimate_normals_pixels", "prepare_pixels"]
+__all__ = [
+    "METHODS",
+    "DEFAULT_METHOD",
+    "DEFAULT_LS_GATE",
+    "estimate_normals",
+    "estimate_normals_pixels",
+    "prepare_pixels",
+    "masked_lower_quantile",
+]
 
 METHODS = ("least_squares", "cnnps", "sparse")
 DEFAULT_METHOD = "sparse"
@@ -82,6 +95,21 @@ def _check_inputs(images, mask, lights, K):
     return L, H, W, mask, K
 
 
+def masked_lower_quantile(x, ok, percent: int):
+    """Lower ``percent``-th percentile of the ``n`` entries ``x[ok]``: the
+    ``((n - 1) percent) // 100``-th smallest, as ``_sparse.lower_quantile_np`` (1 when nothing
+    is ``ok``), with static shapes (a sort of the whole array); ``x``, ``ok``: ``(N,)``."""
+    n = jnp.sum(ok, dtype=jnp.int32)
+    srt = jnp.sort(jnp.where(ok, x, jnp.inf))
+    k = (jnp.maximum(n - 1, 0) * int(percent)) // 100
+    return jnp.where(n > 0, srt[k], 1.0)
+
+
+def _obs_max(obs, valid):
+    """``(P,)`` maximum valid observation (0 where none)."""
+    return jnp.max(jnp.where(valid, obs, 0.0), axis=-1)
+
+
 def _face_viewer(n):
     """Clamps view-frame normals to ``n_z >= _MIN_FACING`` (visible side), renormalised."""
     nz = jnp.maximum(n[..., 2], _MIN_FACING)
@@ -96,7 +124,7 @@ def _keeps_least_squares(obs, valid, c_ls, ls_gate, ls_config):
     return (c_ls >= ls_gate) & (jnp.sum(lit, axis=-1) > ls_config.min_lights)
 
 
-def _sparse_pixels(net: Pretrained, obs, dirs, valid, pixel_ids, seed, *, num_samples, rate, shared, rotations, ls_config):
+def _sparse_pixels(net: Pretrained, obs, dirs, valid, pixel_ids, seed, *, num_samples, rate, shared, rotations, ls_config, level=None):
     n0, albedo, c_ls = least_squares_pixels(obs, dirs, valid, ls_config)
     pid = None if shared else pixel_ids
     M = type(net.module)
@@ -107,7 +135,7 @@ def _sparse_pixels(net: Pretrained, obs, dirs, valid, pixel_ids, seed, *, num_sa
         # with the rotation, so n0 is rotated rather than refitted)
         theta = 2.0 * np.pi * r / rotations
         d_r, n0_r = (dirs, n0) if r == 0 else (rotate_about_view_axis(dirs, theta), rotate_about_view_axis(n0, theta))
-        z = net.module.apply(net.params, sparse_features(obs, d_r, valid, n0_r, albedo), valid, n0_r, method=M.trunk)
+        z = net.module.apply(net.params, sparse_features(obs, d_r, valid, n0_r, albedo), valid, n0_r, level, method=M.trunk)
 
         def one(s, z=z, n0_r=n0_r):
             return net.module.apply(net.params, z, n0_r, DropoutContext(seed, s, pid, rate), method=M.head)
@@ -150,6 +178,7 @@ def estimate_normals_pixels(
     sigma0: Optional[float] = None,
     ls_config: LeastSquaresConfig = LeastSquaresConfig(),
     ls_gate: Optional[float] = DEFAULT_LS_GATE,
+    level=None,
 ):
     """Per-pixel core of :func:`estimate_normals` (pure; jit it with the keyword args static).
 
@@ -157,6 +186,8 @@ def estimate_normals_pixels(
         obs: ``(P, L)`` observations over gains; dirs: ``(P, L, 3)`` view-frame light directions;
         valid: ``(P, L)`` bool; pixel_ids: ``(P,)`` int32 global pixel ids (dropout hash);
         seed: ``(2,)`` uint32 dropout seed. Keyword arguments as in :func:`estimate_normals`.
+        level: ``(P,)`` relative brightness (``_sparse.brightness_level``) for a sparse net with
+            ``context``; None = 1 (ignored by the other estimators).
 
     Returns:
         ``(normals (P, 3) view frame, confidence (P,), spread (P,) radians)``; ``spread`` is the
@@ -176,7 +207,7 @@ def estimate_normals_pixels(
         rotations = int(net.meta.get("rotations", 1)) if method == "sparse" else 1
     kw = dict(num_samples=num_samples, rate=rate, shared=shared_masks, ls_config=ls_config)
     if method == "sparse":
-        samples, ok, n_ls, c_ls = _sparse_pixels(net, obs, dirs, valid, pixel_ids, seed, rotations=rotations, **kw)
+        samples, ok, n_ls, c_ls = _sparse_pixels(net, obs, dirs, valid, pixel_ids, seed, rotations=rotations, level=level, **kw)
     else:
         samples, ok, n_ls, c_ls = _cnnps_pixels(net, obs, dirs, valid, pixel_ids, seed, rotations=rotations, **kw)
     n, conf, spread = mc_summary(samples, sigma0)
@@ -269,10 +300,26 @@ def _estimate_view(net_params, images, mask, lights, K, seed, *, chunk_size, max
 
     spec = (((3,), jnp.float32), ((), jnp.float32), ((), jnp.float32))
     gated = method == "sparse" and ls_gate is not None
+    context = method == "sparse" and bool(getattr(net.module, "context", False))
+    occupied = jnp.arange(cap) < count
+
+    def view_reference(omax):
+        # the view's (lower) 95th-percentile pixel maximum, the context net's brightness reference
+        return masked_lower_quantile(omax, occupied & (omax > 0), LEVEL_PERCENTILE)
+
     if not gated:
+        ref = jnp.float32(1.0)
+        if context:
+            def run_max(start):
+                obs, _, valid, _, _ = gather(jax.lax.dynamic_slice_in_dim(idx, start, chunk))
+                return (_obs_max(obs, valid),)
+
+            ref = view_reference(_over_chunks(run_max, count, cap, chunk, (((), jnp.float32),))[0])
+
         def run(start):
             obs, dirs, valid, Rc, pid = gather(jax.lax.dynamic_slice_in_dim(idx, start, chunk))
-            n, c, s = estimate_normals_pixels(obs, dirs, valid, pid, seed, net=net, ls_gate=None, **opts)
+            lev = brightness_level(_obs_max(obs, valid), ref) if context else None
+            n, c, s = estimate_normals_pixels(obs, dirs, valid, pid, seed, net=net, ls_gate=None, level=lev, **opts)
             return to_camera(Rc, n), c, s
 
         n, c, s = _over_chunks(run, count, cap, chunk, spec)
@@ -284,9 +331,10 @@ def _estimate_view(net_params, images, mask, lights, K, seed, *, chunk_size, max
             obs, dirs, valid, Rc, pid = gather(jax.lax.dynamic_slice_in_dim(idx, start, chunk))
             n, c, s = estimate_normals_pixels(obs, dirs, valid, pid, seed, net=None, ls_gate=None, **ls_opts)
             keep = _keeps_least_squares(obs, valid, c, ls_gate, ls_config)
-            return to_camera(Rc, n), c, s, keep
+            return to_camera(Rc, n), c, s, keep, _obs_max(obs, valid)
 
-        n, c, s, keep = _over_chunks(run_ls, count, cap, chunk, spec + (((), jnp.bool_),))
+        n, c, s, keep, omax = _over_chunks(run_ls, count, cap, chunk, spec + (((), jnp.bool_), ((), jnp.float32)))
+        ref = view_reference(omax) if context else jnp.float32(1.0)
         # the network only where least squares is not kept: those slots packed again
         need = (jnp.arange(cap) < count) & ~keep
         n_need = jnp.sum(need, dtype=jnp.int32)
@@ -297,7 +345,8 @@ def _estimate_view(net_params, images, mask, lights, K, seed, *, chunk_size, max
         def run_net(start):
             p = jax.lax.dynamic_slice_in_dim(pos, start, chunk)
             obs, dirs, valid, Rc, pid = gather(idx_ext[p])
-            n_n, c_n, s_n = estimate_normals_pixels(obs, dirs, valid, pid, seed, net=net, ls_gate=None, **opts)
+            lev = brightness_level(_obs_max(obs, valid), ref) if context else None
+            n_n, c_n, s_n = estimate_normals_pixels(obs, dirs, valid, pid, seed, net=net, ls_gate=None, level=lev, **opts)
             return to_camera(Rc, n_n), c_n * c_ext[p], s_n
 
         n2, c2, s2 = _over_chunks(run_net, n_need, cap, chunk, spec)

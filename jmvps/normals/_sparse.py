@@ -14,8 +14,27 @@ Per pixel, element features (view frame, ``m~_k = m_k / max_j m_j``)::
 residual under the Lambertian fit (large for highlights, negative for cast shadows). Then::
 
     trunk:  phi = relu(D64(relu(D64(f_k))))  -> [masked mean, masked max] over k (128)
-            z   = relu(D96([pool, n0, L_valid / 8]))
+            z   = relu(D96([pool, n0, L_valid / 8 (, log level)]))
     head:   n   = normalise(n0 + D3(Drop(relu(D48(Drop(z))))))
+
+With ``context=True`` the trunk also reads the pixel's *relative brightness*
+``level = max_k m_k / q95`` where ``q95`` is the (lower) 95th percentile of ``max_k m_k`` over the
+view's pixels (:func:`brightness_level`, ``LEVEL_PERCENTILE``): the one piece of view-level
+evidence a per-pixel net lacks. The view's pixels share the exposure and (up to texture) the
+albedo, so on a metal a pixel inside the specular lobe (near-frontal normal, level ~1) and one
+in the dim diffuse regime (tilted ~30 degrees, level ~0.2) are told apart, while their patterns
+``m~_k`` (divided by the maximum) are nearly the same: without it the net (and least squares)
+tilts near-frontal metal normals by ~25 degrees (measured on the val split, 8 LEDs, preset
+``metallic``). A high quantile, not the median, because the brightest pixels of a curved object
+are its near-frontal ones whatever the spread of its other normals (the median shifts with that
+spread: training samples hold more grazing normals than views). Training takes it over the
+``samples_per_material`` samples that share one material (``_data``); ``estimate_normals`` over
+the view's mask pixels. It assumes a view shows a range of normals including near-frontal ones
+(an object filling the frame), not e.g. a single tilted plane. Not shipped: a context net
+fine-tuned from the shipped weights reached 6.43 deg on the shared meshes' metallic views
+(8.27 shipped), but the 95th percentile was chosen by comparing the level statistic of the
+validation samples with that of the shared meshes' views (the median, the validation-only
+choice, gave 12 deg there): the figure is not a clean held-out result (session-6 note).
 
 Dropout (rate ``dropout_rate``) sits only in the head, so an S-sample MC-dropout pass costs one
 trunk evaluation plus S small heads (the uncertainty is that of the head's weights, the part that
@@ -32,7 +51,9 @@ import jax.numpy as jnp
 from ..geometry import safe_normalize
 from ._dropout import DropoutContext
 
-__all__ = ["SparsePSNet", "sparse_features"]
+__all__ = ["SparsePSNet", "sparse_features", "brightness_level", "level_feature", "LEVEL_PERCENTILE", "lower_quantile_np"]
+
+LEVEL_PERCENTILE = 95
 
 
 def sparse_features(obs, dirs, valid, n0, albedo):
@@ -56,16 +77,45 @@ def sparse_features(obs, dirs, valid, n0, albedo):
     return jnp.where(valid[..., None], f, 0.0)
 
 
+def brightness_level(omax, ref):
+    """Relative brightness ``omax / ref`` (1 where either is not positive).
+
+    Args:
+        omax: ``(P,)`` per-pixel maximum observation ``max_k m_k`` (gains divided out).
+        ref: scalar (or broadcastable) reference, the lower ``LEVEL_PERCENTILE``-th percentile of
+            ``omax`` over the view's pixels with ``omax > 0`` (``_estimate.masked_lower_quantile``;
+            training: :func:`lower_quantile_np` over a material's samples).
+    """
+    ok = (omax > 0) & (ref > 0)
+    return jnp.where(ok, omax / jnp.where(ok, ref, 1.0), 1.0)
+
+
+def lower_quantile_np(x, percent: int):
+    """The ``((n - 1) percent) // 100``-th smallest of the ``n`` positive entries of ``x`` (None
+    if none): integer arithmetic, so training and ``_estimate.masked_lower_quantile`` agree."""
+    import numpy as np
+
+    s = np.sort(np.asarray(x)[np.asarray(x) > 0])
+    return s[((s.size - 1) * int(percent)) // 100] if s.size else None
+
+
+def level_feature(level):
+    """Trunk input from :func:`brightness_level`: ``log(level)`` clipped to ``[-5, 5]``, ``(P, 1)``."""
+    return jnp.clip(jnp.log(jnp.maximum(level, 1e-6)), -5.0, 5.0)[:, None]
+
+
 class SparsePSNet(nn.Module):
     """Set network over (observation, light) pairs; see the module docstring.
 
     Use ``apply(params, ..., method=SparsePSNet.trunk)`` once and
     ``apply(params, ..., method=SparsePSNet.head)`` per MC sample; ``__call__`` does both.
+    ``context``: the trunk also reads ``level`` (see the module docstring; None = level 1).
     """
 
     width: int = 64
     hidden: int = 96
     head_hidden: int = 48
+    context: bool = False
 
     def setup(self):
         self.phi1 = nn.Dense(self.width)
@@ -74,15 +124,19 @@ class SparsePSNet(nn.Module):
         self.rho2 = nn.Dense(self.head_hidden)
         self.out = nn.Dense(3, kernel_init=nn.initializers.zeros)
 
-    def trunk(self, feats, valid, n0):
-        """``(P, L, 9)`` features, ``(P, L)`` validity, ``(P, 3)`` n0 -> ``(P, hidden)``."""
+    def trunk(self, feats, valid, n0, level=None):
+        """``(P, L, 9)`` features, ``(P, L)`` validity, ``(P, 3)`` n0 (and with ``context`` the
+        ``(P,)`` relative brightness ``level``) -> ``(P, hidden)``."""
         phi = nn.relu(self.phi2(nn.relu(self.phi1(feats))))
         v = valid[..., None]
         cnt = jnp.sum(valid, axis=-1, keepdims=True).astype(phi.dtype)
         mean = jnp.sum(jnp.where(v, phi, 0.0), axis=1) / jnp.maximum(cnt, 1.0)
         mx = jnp.max(jnp.where(v, phi, -jnp.inf), axis=1)
         mx = jnp.where(cnt > 0, mx, 0.0)
-        g = jnp.concatenate([mean, mx, n0, cnt / 8.0], -1)
+        g = [mean, mx, n0, cnt / 8.0]
+        if self.context:
+            g.append(level_feature(jnp.ones(n0.shape[:1], n0.dtype) if level is None else level))
+        g = jnp.concatenate(g, -1)
         return nn.relu(self.rho1(g))
 
     def head(self, z, n0, drop: DropoutContext):
@@ -91,5 +145,5 @@ class SparsePSNet(nn.Module):
         d = self.out(drop.apply(h, 1))
         return safe_normalize(n0 + d)
 
-    def __call__(self, feats, valid, n0, drop: DropoutContext):
-        return self.head(self.trunk(feats, valid, n0), n0, drop)
+    def __call__(self, feats, valid, n0, drop: DropoutContext, level=None):
+        return self.head(self.trunk(feats, valid, n0, level), n0, drop)

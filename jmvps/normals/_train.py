@@ -60,12 +60,28 @@ def default_data_config(name: str) -> TrainDataConfig:
 
 
 def _forward(name, module, params, batch, drop, ls_config):
-    obs, dirs, valid = batch
+    obs, dirs, valid, level = batch
     if name == "cnnps":
         return module.apply(params, observation_maps(obs, dirs, valid), drop)
     n0, albedo, _ = least_squares_pixels(obs, dirs, valid, ls_config)
     feats = sparse_features(obs, dirs, valid, n0, albedo)
-    return module.apply(params, feats, valid, n0, drop)
+    return module.apply(params, feats, valid, n0, drop, level)
+
+
+def _extend_params(init_params, fresh_params):
+    """``init_params`` placed into the (possibly larger) ``fresh_params`` tree: equal shapes are
+    copied; a kernel with more input rows (a sparsenet gaining its ``context`` input) gets the
+    old rows and zeros for the new ones, so the extended network starts as the old function."""
+
+    def put(old, new):
+        old = jnp.asarray(old)
+        if old.shape == new.shape:
+            return old
+        if old.ndim == 2 and new.ndim == 2 and old.shape[1] == new.shape[1] and old.shape[0] < new.shape[0]:
+            return jnp.concatenate([old, jnp.zeros((new.shape[0] - old.shape[0], new.shape[1]), old.dtype)], 0)
+        raise ValueError(f"cannot extend a parameter of shape {old.shape} to {new.shape}")
+
+    return jax.tree_util.tree_map(put, init_params, fresh_params)
 
 
 def _take(batch: ObservationBatch, idx):
@@ -86,7 +102,8 @@ def train_network(
     """Trains ``"cnnps"`` or ``"sparsenet"`` and calibrates its confidence scale.
 
     Args:
-        init: start from this network's parameters (fine-tuning; its ``arch`` must be ``arch``)
+        init: start from this network's parameters (fine-tuning; its ``arch`` must be ``arch``,
+            up to a sparsenet gaining ``context``: the new input starts with zero weights)
             instead of a fresh initialisation; ``meta["init"]`` then records its steps and wall time.
         rotations: sparsenet only: test-time rotations stored as ``meta["rotations"]`` (the
             default of ``estimate_normals``); validation and ``sigma0`` use them.
@@ -101,23 +118,24 @@ def train_network(
     key, k_init = jax.random.split(key)
     module, params = init_model(name, k_init, arch)
     if init is not None:
-        if init.name != name or dict(init.meta.get("arch") or {}) != dict(arch or {}):
+        strip = lambda a: {k: v for k, v in dict(a or {}).items() if k != "context"}  # noqa: E731
+        if init.name != name or strip(init.meta.get("arch")) != strip(arch):
             raise ValueError(f"init network {init.name} {init.meta.get('arch')} does not match {name} {arch}")
-        params = jax.tree_util.tree_map(jnp.asarray, init.params)
+        params = _extend_params(init.params, params)
     schedule = optax.cosine_decay_schedule(config.learning_rate, config.steps, alpha=0.05)
     opt = optax.adam(schedule)
     opt_state = opt.init(params)
     rate = config.dropout_rate
 
-    def loss_fn(p, obs, dirs, valid, normals, seed, step):
+    def loss_fn(p, obs, dirs, valid, level, normals, seed, step):
         pid = jnp.arange(obs.shape[0], dtype=jnp.int32) + step * obs.shape[0]
         drop = DropoutContext(seed, jnp.int32(0), pid, rate)
-        pred = _forward(name, module, p, (obs, dirs, valid), drop, ls_config)
+        pred = _forward(name, module, p, (obs, dirs, valid, level), drop, ls_config)
         return jnp.mean(angle_between(pred, normals))
 
     @jax.jit
-    def step_fn(p, s, obs, dirs, valid, normals, seed, step):
-        loss, g = jax.value_and_grad(loss_fn)(p, obs, dirs, valid, normals, seed, step)
+    def step_fn(p, s, obs, dirs, valid, level, normals, seed, step):
+        loss, g = jax.value_and_grad(loss_fn)(p, obs, dirs, valid, level, normals, seed, step)
         upd, s = opt.update(g, s, p)
         return optax.apply_updates(p, upd), s, loss
 
@@ -137,7 +155,7 @@ def train_network(
             batch = sample_observations(rng, config.batch_size, data, "train")
         key, k = jax.random.split(key)
         params, opt_state, loss = step_fn(
-            params, opt_state, batch.obs, batch.dirs, batch.valid, batch.normals, seed_from_key(k), jnp.int32(step)
+            params, opt_state, batch.obs, batch.dirs, batch.valid, batch.level, batch.normals, seed_from_key(k), jnp.int32(step)
         )
         loss = float(loss)
         running = loss if running is None else 0.98 * running + 0.02 * loss
@@ -188,13 +206,13 @@ def validate_network(net: Pretrained, data: TrainDataConfig, num: int = 20000, s
     pid = jnp.arange(num, dtype=jnp.int32)
 
     @jax.jit
-    def run(obs, dirs, valid):
-        n, _, spread = estimate_normals_pixels(obs, dirs, valid, pid[: obs.shape[0]], seed_u, method=method, net=net, num_samples=num_samples, sigma0=1.0, ls_config=ls_config, ls_gate=None)
+    def run(obs, dirs, valid, level):
+        n, _, spread = estimate_normals_pixels(obs, dirs, valid, pid[: obs.shape[0]], seed_u, method=method, net=net, num_samples=num_samples, sigma0=1.0, ls_config=ls_config, ls_gate=None, level=level)
         n_ls, _, _ = least_squares_pixels(obs, dirs, valid, ls_config)
         return n, spread, n_ls
 
     chunk = 2000 if method == "cnnps" else num
-    outs = [run(batch.obs[i : i + chunk], batch.dirs[i : i + chunk], batch.valid[i : i + chunk]) for i in range(0, num, chunk)]
+    outs = [run(*(a[i : i + chunk] for a in (batch.obs, batch.dirs, batch.valid, batch.level))) for i in range(0, num, chunk)]
     n, spread, n_ls = (np.concatenate([np.asarray(o[j]) for o in outs]) for j in range(3))
     err = np.degrees(np.asarray(angle_between(jnp.asarray(n), jnp.asarray(batch.normals))))
     err_ls = np.degrees(np.asarray(angle_between(jnp.asarray(n_ls), jnp.asarray(batch.normals))))

@@ -50,7 +50,7 @@ def init_model(name: str, key, arch: dict | None = None):
     if name == "cnnps":
         params = module.init(key, jnp.zeros((1, 32, 32, 1)), drop)
     else:
-        params = module.init(key, jnp.zeros((1, 8, 9)), jnp.ones((1, 8), bool), jnp.zeros((1, 3)), drop)
+        params = module.init(key, jnp.zeros((1, 8, 9)), jnp.ones((1, 8), bool), jnp.zeros((1, 3)), drop, jnp.ones((1,)))
     return module, params
 
 

@@ -137,7 +137,8 @@ def test_shipped_sparse_net_confidence_ranks_errors():
     net = load_pretrained("sparsenet")
     b = sample_observations(np.random.default_rng(11), 3000, TrainDataConfig(), "val")
     n, conf, _ = estimate_normals_pixels(
-        jnp.asarray(b.obs), jnp.asarray(b.dirs), jnp.asarray(b.valid), jnp.arange(3000, dtype=jnp.int32), jnp.asarray([5, 6], jnp.uint32), method="sparse", net=net, ls_gate=None
+        jnp.asarray(b.obs), jnp.asarray(b.dirs), jnp.asarray(b.valid), jnp.arange(3000, dtype=jnp.int32), jnp.asarray([5, 6], jnp.uint32), method="sparse", net=net, ls_gate=None,
+        level=jnp.asarray(b.level),  # the view context of a context net (ignored otherwise)
     )
     err = normal_angular_error(np.asarray(n), b.normals)
     assert confidence_error_spearman(np.asarray(conf), err) >= 0.4
