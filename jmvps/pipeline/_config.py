@@ -24,7 +24,9 @@ DEFAULT_REFINE = RefineConfig(prior_scale=0.03, crop_to_mask=False)
 #: error, so a larger correction is a wrong ICP minimum (the library default, 20 deg / 5 cm,
 #: assumes no odometry). Measured at the Table-1 protocol (36 views, 250 px) with
 #: ``lost_views="odometry"``: spot F 0.059 -> 0.118 (23 -> 36 views fused, mean rotation error
-#: 13.1 -> 3.9 deg); the sculpture unchanged (0.144 / 0.142, no drift correction).
+#: 13.1 -> 3.9 deg); the sculpture unchanged (0.144 / 0.142, no drift correction), but the default
+#: capture with its incremental + global correction 0.818 -> 0.794 (single runs; small changes of
+#: the registration move that figure by ~0.03).
 DEFAULT_TRACKER = TrackerConfig(icp=IcpConfig(estimate_scale=True, max_rotation_jump=0.0524, max_translation_jump=0.01))
 
 __all__ = ["PipelineConfig"]
