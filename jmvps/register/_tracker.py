@@ -16,6 +16,8 @@ from typing import Literal, NamedTuple, Optional
 
 import numpy as np
 
+from jmvps.geometry import rotation_angle
+
 from ._codes import RegistrationCode
 from ._features import FeatureConfig, FeatureResult, feature_registration
 from ._icp import IcpConfig, IcpReference, track
@@ -99,7 +101,7 @@ def pose_jump_exceeded(T_from, T_to, config: IcpConfig) -> bool:
     if not (np.all(np.isfinite(T_from)) and np.all(np.isfinite(T_to))):
         return True
     D = np.linalg.inv(np.asarray(T_from, np.float64)) @ np.asarray(T_to, np.float64)
-    angle = np.arccos(np.clip((np.trace(D[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))
+    angle = float(rotation_angle(D[:3, :3]))  # the angle ICP's own POSE_JUMP test uses
     move = np.linalg.norm(np.asarray(T_to, np.float64)[:3, 3] - np.asarray(T_from, np.float64)[:3, 3])
     return bool(angle > config.max_rotation_jump or move > config.max_translation_jump)
 
