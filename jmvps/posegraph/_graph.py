@@ -304,7 +304,7 @@ def incremental_pose_graph(T_world_cam, edges: PoseGraphEdges, *, config: PoseGr
     nodes = free + anchors
     keep = np.nonzero(touches & np.isin(ei, nodes) & np.isin(ej, nodes))[0][::-1][: config.max_edges]
     if len(free) == 0 or len(keep) == 0:
-        T0 = jnp.asarray(T_all)
+        T0 = jax.device_put(T_all.astype(dtype))  # not jnp.asarray: see the end of this function
         c0 = jnp.asarray(0.0, T0.dtype)
         return PoseGraphResult(T0, c0, c0, jnp.asarray(True), jnp.asarray(0))
 
@@ -328,6 +328,10 @@ def incremental_pose_graph(T_world_cam, edges: PoseGraphEdges, *, config: PoseGr
     T0 = jnp.asarray(T_sub)
     c0 = _cost(T0, sub_edges)
     T, converged, steps = _solve_jit(T0, jnp.asarray(free_slots), sub_edges, config)
-    T_out = T_all.copy()
-    T_out[free] = np.asarray(T[: len(free)], dtype)
-    return PoseGraphResult(jnp.asarray(T_out), c0, _cost(T, sub_edges), converged, steps)
+    # host-side slicing and jax.device_put: a device slice of a length that grows with the window,
+    # and jnp.asarray of an (N, 4, 4) host array whose N grows with every view (jax 0.10 stages it
+    # through a jitted copy per shape), each compiled a small XLA program per view (~3 s per
+    # 36-view capture)
+    T_out = T_all.astype(dtype)
+    T_out[free] = np.asarray(T, dtype)[: len(free)]
+    return PoseGraphResult(jax.device_put(T_out), c0, _cost(T, sub_edges), converged, steps)

@@ -113,6 +113,27 @@ def test_incremental_window_recovers_latest_poses():
     assert np.all(np.isfinite(res.T_world_cam))
 
 
+def test_incremental_window_compiles_nothing_as_the_capture_grows():
+    """One compiled solve for every view count (the session calls this after every stop; a device
+    slice of a growing length or ``jnp.asarray`` of the growing ``(N, 4, 4)`` pose stack used to
+    compile a small program per view)."""
+    from jmvps.pipeline import CompileCounter
+
+    T_true = _circle()
+    rng = np.random.default_rng(3)
+    T0 = np.stack([_noise(rng, 0.002, 0.01) @ T for T in T_true]).astype(np.float64)
+    cfg = PoseGraphConfig(window=4, max_anchors=4, max_edges=16)
+    counts = []
+    for n in range(3, N + 1):
+        edges = _edges(T_true[:n], [(i, j) for i, j in _pairs(n) if j < n])
+        with CompileCounter() as cc:
+            res = incremental_pose_graph(T0[:n], edges, config=cfg)
+            np.asarray(res.T_world_cam)
+        counts.append(cc.count)
+        assert res.T_world_cam.shape == (n, 4, 4)
+    assert counts[2:] == [0] * (len(counts) - 2), counts  # (the first calls may compile the solve)
+
+
 def test_select_pairs_finds_neighbours_and_loop_closure():
     T = np.stack([look_at([0.1 * np.cos(a), 0.1 * np.sin(a), 0.03], [0, 0, 0]) for a in np.radians(np.arange(36) * 10.0)])
     pairs = {tuple(p) for p in select_pairs(T)}
