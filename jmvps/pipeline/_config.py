@@ -67,6 +67,20 @@ class PipelineConfig:
             this scale poorly: for a 4 cm object at 10 cm a 1 % scale error and a 1 mm shift along
             the optical axis differ by 0.2 mm at the object's rim (measured: sim(3) ICP leaves
             1-5 % scale errors). Needs ``calibrate_intensities`` and a fixed exposure.
+        later_scale: where ``photometric_scale`` takes a later view's scale from: ``"albedo"``
+            (the albedo ratio to the previous fused view, above: a relative measurement, so its
+            errors accumulate along the capture) or ``"photometric"`` (each view's own absolute
+            near-field cue, :func:`jmvps.depth.photometric_depth_scale` on the registered depth,
+            as ``first_scale="photometric"`` does for the first view; diffuse reflection assumed;
+            18 LED calibrations per view, ~1-2 s on this CPU). Measured on the default capture
+            (``python evaluate/eval_run_views.py``): the default's per-view depth scale drifts to
+            2.6 % too small by view 33 while the absolute cue stays within 0.1-0.3 % of the truth;
+            with both ``first_scale`` and ``later_scale`` photometric every view's scale is within
+            0.2 % and the depth ARD falls 0.0137 -> 0.0045, yet the F-score falls 0.794 -> 0.536
+            (after a similarity alignment 0.593 -> 0.693): the registration to the model then
+            places the cameras ~0.7 % too far back, a bias of the fused model (the refined depth
+            0-3 px inside the silhouette lies 0.5-1.3 mm in front of the true surface; fusing
+            without those pixels, hard or with a soft weight, made it worse). Hence not the default.
         normals_method: estimator of :func:`jmvps.normals.estimate_normals` (``"sparse"``,
             ``"cnnps"`` or ``"least_squares"``).
         num_samples: MC-dropout samples S.
@@ -165,6 +179,7 @@ class PipelineConfig:
     calibrate_intensities: bool = True
     calibration_stride: int = 2
     photometric_scale: bool = True
+    later_scale: Literal["albedo", "photometric"] = "albedo"
     normals_method: str = "sparse"
     num_samples: int = 10
     depth_prior: Literal["depthnet", "model"] = "depthnet"
@@ -189,6 +204,8 @@ class PipelineConfig:
     def __post_init__(self):
         if self.lost_views not in ("skip", "odometry"):
             raise ValueError(f"PipelineConfig.lost_views must be 'skip' or 'odometry', got {self.lost_views!r}")
+        if self.later_scale not in ("albedo", "photometric"):
+            raise ValueError(f"PipelineConfig.later_scale must be 'albedo' or 'photometric', got {self.later_scale!r}")
         if self.first_scale not in ("standoff", "photometric"):
             raise ValueError(f"PipelineConfig.first_scale must be 'standoff' or 'photometric', got {self.first_scale!r}")
         if self.engine not in ("auto", "step", "stages"):

@@ -382,7 +382,12 @@ class Session:
                 refined = (reg.scale * refined).astype(np.float32)
             if code == _SUCCESS and cfg.photometric_scale and prev.get("albedo") is not None and isinstance(light_model, normals_mod.NearLights):
                 t1 = time.perf_counter()
-                s_ph = self._photometric_scale(images, light_model, np.asarray(normals), mask, refined, T, prev)
+                if cfg.later_scale == "photometric":
+                    log_s, good = _step.absolute_log_scale_jit(jnp.asarray(images, jnp.float32), light_model._replace(
+                        depth=jnp.asarray(refined, jnp.float32)), jnp.asarray(mask))
+                    s_ph = float(np.exp(float(log_s))) if bool(good) else None
+                else:
+                    s_ph = self._photometric_scale(images, light_model, np.asarray(normals), mask, refined, T, prev)
                 if s_ph is not None:
                     refined = (s_ph * refined).astype(np.float32)
                     icp_rigid = dataclasses.replace(cfg.tracker.icp, estimate_scale=False)

@@ -428,6 +428,19 @@ def _photometric_log_scale(images, lights, normals, mask, depth, T, state: StepS
     return jnp.where(good, log_s, 0.0), good
 
 
+def _absolute_log_scale(images, lights, mask, *, max_log: float = 0.1):
+    """``(log s, ok)`` of :func:`jmvps.depth.photometric_depth_scale` on ``lights.depth`` (the
+    ``later_scale="photometric"`` correction); not ok without an interior minimum or beyond
+    ``max_log``. Shared by both engines."""
+    ps = depth_mod.photometric_depth_scale(images, lights, mask & (lights.depth > 0))
+    log_s = jnp.log(jnp.where(ps.valid & (ps.scale > 0), ps.scale, 1.0))
+    good = ps.valid & jnp.isfinite(log_s) & (jnp.abs(log_s) <= max_log)
+    return jnp.where(good, log_s, 0.0).astype(jnp.float32), good
+
+
+absolute_log_scale_jit = jax.jit(_absolute_log_scale)
+
+
 def _predict_pose(state: StepState, view: StepView, first):
     """Odometry prediction (``jmvps.register.predict_pose``); the nominal pose at the first stop."""
     motion = jnp.linalg.inv(state.prev_nominal) @ view.T_world_cam_nominal
@@ -551,7 +564,10 @@ def _step_jit(params: StepParams, state: StepState, view: StepView):
     T = jnp.where(ok, res.T_world_cam, T_pred)
     inl, rmse, info = res.inlier_ratio, res.rmse, res.information
     if cfg.photometric_scale:
-        log_s, good = _photometric_log_scale(images, lights, normals, mask, depth_reg, T, state, K)
+        if cfg.later_scale == "photometric":  # each view's absolute near-field scale
+            log_s, good = _absolute_log_scale(images, lights._replace(depth=depth_reg), mask)
+        else:  # relative to the last fused view's albedo
+            log_s, good = _photometric_log_scale(images, lights, normals, mask, depth_reg, T, state, K)
         good = good & ok
         s_ph = jnp.exp(log_s)
         depth_ph = (s_ph * depth_reg).astype(jnp.float32)
