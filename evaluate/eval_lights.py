@@ -1,12 +1,18 @@
 """Light calibration on held-out simulated captures of the shared meshes (issue 3).
 
 For every mesh in ``--meshes`` (default ``/work/shared/data/meshes/*.obj``, never used for
-training) and every material in ``--materials``, simulate the default rig capture (8 LEDs, 36
+training; ``kind:seed`` names a procedural validation object instead, e.g. ``blob:3000000``,
+``union:3000002``: ``make_object`` / ``jmvps.sim._shapes_extra`` kinds, seeds outside the
+training and validation ranges of ``train/train_lcnet.py``) and every material in ``--materials``, simulate the default rig capture (8 LEDs, 36
 stops, ``jmvps.sim.simulate_capture``), run the shipped LCNet per view, pool over the stops and
 estimate the LED positions from the pooled directions and the ground-truth depth. Prints the
 figures and writes them to ``--out`` (JSON).
 
     python evaluate/eval_lights.py --out evaluate/results/lights.json
+
+``polar_bias_deg_pooled`` is the signed error of the pooled directions' angle from the camera
+axis (mean over LEDs; > 0: farther off-axis than the truth), the part of the error that pooling
+over stops keeps.
 
 Targets (issue 3): per-view mean direction error <= 5 deg, pooled over 36 stops <= 3 deg,
 relative intensity error <= 0.07 (after a global scale).
@@ -44,6 +50,8 @@ def evaluate_capture(params, config, capture, gt):
         dirs_views.append(d)
         centres.append(lights.object_centre(vgt.depth, capture.K, vgt.normals))
     pooled_d, pooled_i = np.asarray(state.directions), np.asarray(state.intensities)
+    gt_mean = np.mean([v.light_directions for v in gt.views], axis=0)
+    polar = lambda l: np.degrees(np.arccos(np.clip(-l[..., 2] / np.linalg.norm(l, axis=-1), -1.0, 1.0)))  # noqa: E731
     final_dir = [light_direction_error(pooled_d, v.light_directions).mean() for v in gt.views]
     final_int = [float(light_intensity_error(pooled_i, v.light_intensities)) for v in gt.views]
     centres = np.stack(centres)
@@ -58,12 +66,29 @@ def evaluate_capture(params, config, capture, gt):
         "dir_err_deg_pooled_running": float(np.mean(running_dir)),
         "int_err_per_view": float(np.mean(per_view_int)),
         "int_err_pooled_final": float(np.mean(final_int)),
+        "polar_bias_deg_pooled": float(np.mean(polar(pooled_d) - polar(gt_mean))),
         "centre_err_mm": float(np.linalg.norm(centres - true_centres, axis=1).mean() * 1000),
         "led_pos_err_mm_plane_prior": led_err(rig_pooled),
         "led_pos_err_mm_free_3d": led_err(rig_free),
         "led_pos_condition_free_3d": float(np.median(rig_free.condition)),
         "lcnet_s_per_view": t_net / len(capture.views),
     }
+
+
+def load_eval_mesh(spec):
+    """A mesh file, or ``kind:seed`` for a procedural validation object (see the module docstring)."""
+    if spec.endswith(".obj") or os.path.isfile(spec):
+        return sim.load_mesh(spec)
+    kind, _, seed = spec.partition(":")
+    if not seed.isdigit():
+        raise SystemExit(f"--meshes: {spec!r} is neither a mesh file nor kind:seed")
+    from jmvps.sim._shapes_extra import EXTRA_OBJECTS, make_extra_object
+
+    if kind in sim.OBJECTS:
+        return sim.make_object(kind, int(seed))
+    if kind in EXTRA_OBJECTS:
+        return make_extra_object(kind, int(seed))
+    raise SystemExit(f"--meshes: unknown kind {kind!r}; choose one of {sim.OBJECTS + EXTRA_OBJECTS}")
 
 
 def main():
@@ -90,7 +115,7 @@ def main():
         params, config = lights.load_weights(args.weights)
     rows = []
     for path in args.meshes:
-        mesh = sim.load_mesh(path)
+        mesh = load_eval_mesh(path)
         for material in args.materials:
             cfg = sim.SimConfig(material=material, trajectory=args.trajectory, num_stops=args.num_stops)
             capture, gt = sim.simulate_capture(mesh, cfg, seed=args.seed)
@@ -102,7 +127,7 @@ def main():
                 print(
                     f"{r['mesh']:>20s} {material:>8s} {decode:>15s}: dir {r['dir_err_deg_per_view']:.2f} deg/view, "
                     f"pooled {r['dir_err_deg_pooled_final']:.2f} deg, int {r['int_err_per_view']:.3f}/view "
-                    f"{r['int_err_pooled_final']:.3f} pooled, LED pos {r['led_pos_err_mm_plane_prior']:.1f} mm (plane) "
+                    f"{r['int_err_pooled_final']:.3f} pooled, polar bias {r['polar_bias_deg_pooled']:+.2f} deg, LED pos {r['led_pos_err_mm_plane_prior']:.1f} mm (plane) "
                     f"{r['led_pos_err_mm_free_3d']:.1f} mm (free)",
                     flush=True,
                 )

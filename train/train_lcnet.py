@@ -9,8 +9,12 @@ Two steps, run in the background on a shared CPU:
 ``--objects`` also the extra non-star-shaped, thin, holed, open and low-poly kinds of
 ``jmvps.sim._shapes_extra``), random materials and random light sets
 (``jmvps.lights.render_light_sample``); the validation split uses other shape seeds and another
-material stream. The shared third-party meshes are never used. ``fit --init`` fine-tunes saved
-weights; ``--extra-val`` reports further held-out sets.
+material stream (``--train-seed-offset`` moves the training shape seeds, e.g. to render a set
+disjoint from an earlier one). The shared third-party meshes are never used. ``fit --init``
+fine-tunes saved weights; ``fit --data A B`` trains on the union of the sets' train splits (A's
+val split is the main one, B's is reported as well); ``--extra-val`` reports further held-out
+sets. Validation reports mean errors and, for ring sets, the mean signed azimuth, elevation and
+polar-angle errors (``*_bias_deg_ring``: the part of the error that pooling over stops keeps).
 ``fit`` trains with Adam 5e-4 halved every ``--halve-every`` epochs (paper: 5 of 20) and reports
 held-out errors after each epoch (``--log`` JSON).
 """
@@ -47,7 +51,7 @@ def render(args):
     objects = tuple(args.objects) if args.objects else scene.objects
     out = {}
     t0 = time.time()
-    for split, count, offset in (("train", args.num_train, 0), ("val", args.num_val, VAL_SEED_OFFSET)):
+    for split, count, offset in (("train", args.num_train, args.train_seed_offset), ("val", args.num_val, VAL_SEED_OFFSET)):
         samples = []
         mesh_index = 0
         t_split = time.time()
@@ -93,17 +97,43 @@ def evaluate(params, config, data, split, batch=16, variants=("expectation", "ar
         d, i = np.concatenate(d_all), np.concatenate(i_all)
         ang = light_direction_error(d, gt_d).mean(axis=1)
         ie = light_intensity_error(i, gt_i)
+        bias = _signed_errors(d, gt_d)
         res[decode] = {
             "dir_err_deg_ring": float(ang[ring].mean()) if ring.any() else None,
             "dir_err_deg_dense": float(ang[~ring].mean()) if (~ring).any() else None,
             "int_err_ring": float(ie[ring].mean()) if ring.any() else None,
             "int_err_dense": float(ie[~ring].mean()) if (~ring).any() else None,
+            **{f"{k}_bias_deg_ring": (float(v[ring].mean()) if ring.any() else None) for k, v in bias.items()},
         }
     return res
 
 
+def _signed_errors(pred, gt):
+    """Signed angle errors in degrees, ``(N, L)`` each: azimuth and elevation (``jmvps.lights``
+    convention) and the polar angle from the camera axis (``> 0``: estimate farther off-axis)."""
+    t, f = (np.degrees(np.asarray(a)) for a in lights.directions_to_angles(pred))
+    tg, fg = (np.degrees(np.asarray(a)) for a in lights.directions_to_angles(gt))
+    polar = lambda l: np.degrees(np.arccos(np.clip(-l[..., 2] / np.linalg.norm(l, axis=-1), -1.0, 1.0)))  # noqa: E731
+    return {"azimuth": t - tg, "elevation": f - fg, "polar": polar(pred) - polar(gt)}
+
+
+def _load_train_sets(paths):
+    """The first set's arrays with the train splits of all ``paths`` concatenated (same light
+    count and input size); the other sets' val splits are returned as extra validation paths."""
+    data = dict(np.load(paths[0]))
+    more_val = []
+    for path in paths[1:]:
+        with np.load(path) as more:
+            for k in ("images", "mask", "dirs", "ints", "ring"):
+                data[f"train_{k}"] = np.concatenate([data[f"train_{k}"], more[f"train_{k}"]])
+            if "val_images" in more:
+                more_val.append(path)
+    return data, more_val
+
+
 def fit(args):
-    data = dict(np.load(args.data))
+    data, more_val = _load_train_sets(args.data)
+    args.extra_val = [*more_val, *[p for p in args.extra_val if p not in more_val]]
     n = len(data["train_images"])
     config = lights.LCNetConfig(width=args.width, input_size=data["train_images"].shape[-1])
     steps_per_epoch = n // args.batch
@@ -191,9 +221,10 @@ def main():
     r.add_argument("--views-per-mesh", type=int, default=3)
     r.add_argument("--input-size", type=int, default=128)
     r.add_argument("--max-minutes", type=float, default=float("inf"), help="stop rendering the train split after this wall time")
+    r.add_argument("--train-seed-offset", type=int, default=0, help="first training shape seed (another offset gives a set disjoint from the default one)")
     r.add_argument("--objects", nargs="*", default=None, help="shape kinds cycled over meshes (default blob sculpture; extra: union flat handle open lowpoly)")
     f = sub.add_parser("fit", help="train LCNet on a rendered set")
-    f.add_argument("--data", default="/tmp/lcnet_data.npz")
+    f.add_argument("--data", nargs="+", default=["/tmp/lcnet_data.npz"], help="rendered sets; their train splits are concatenated, the first one's val split is the main val")
     f.add_argument("--out", default="jmvps/weights/lcnet.msgpack")
     f.add_argument("--log", default="/tmp/lcnet_train_log.json")
     f.add_argument("--width", type=float, default=0.5)
