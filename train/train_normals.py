@@ -38,7 +38,10 @@ def main(argv=None):
     ap.add_argument("--hidden", type=int, default=None, help="sparsenet: trunk output width")
     ap.add_argument("--head-hidden", type=int, default=None, help="sparsenet: MC-dropout head width")
     ap.add_argument("--context", action="store_true",
-                    help="sparsenet: the trunk also reads the pixel's brightness relative to the view's median (SparsePSNet.context)")
+                    help="sparsenet: the trunk also reads the pixel's brightness relative to the view's --level-percentile pixel maximum (SparsePSNet.context)")
+    ap.add_argument("--level-percentile", type=int, default=None,
+                    help="sparsenet --context: percentile of the view's pixel maxima the brightness level divides by "
+                         "(default 95; chosen on procedural views by evaluate/choose_level_percentile.py)")
     ap.add_argument("--init", default=None, help="directory of <model>.msgpack/.json to fine-tune from (same arch)")
     ap.add_argument("--rotations", type=int, default=1, help="sparsenet: test-time rotations stored in its meta (validated with them)")
     ap.add_argument("--seed", type=int, default=0)
@@ -62,11 +65,17 @@ def main(argv=None):
         data = dataclasses.replace(data, samples_per_material=args.samples_per_material)
     if args.full_ring_prob is not None:
         data = dataclasses.replace(data, full_ring_prob=args.full_ring_prob)
+    if args.level_percentile is not None:
+        if not args.context:
+            ap.error("--level-percentile applies with --context only")
+        data = dataclasses.replace(data, level_percentile=args.level_percentile)
     log = lambda s: print(s, flush=True)  # noqa: E731
     log(f"command: {' '.join(sys.argv)}")
     arch = {k: v for k, v in (("width", args.width), ("hidden", args.hidden), ("head_hidden", args.head_hidden)) if v is not None}
     if args.context:
         arch["context"] = True
+        if args.level_percentile is not None:
+            arch["level_percentile"] = args.level_percentile
     if arch and args.model != "sparsenet":
         ap.error("--width/--hidden/--head-hidden/--context apply to sparsenet only")
     init = load_pretrained(args.model, args.init) if args.init else None

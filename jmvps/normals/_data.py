@@ -61,6 +61,8 @@ class TrainDataConfig:
         full_ring_prob: probability that a ``ring`` sample fires all ``ring_leds`` LEDs (the
             rig's default capture) instead of a uniform ``min_lights..max_lights`` count; 0 (the
             default) draws no extra random numbers, so older data configs reproduce exactly.
+        level_percentile: the percentile of the group's pixel maxima that ``level`` divides by
+            (must equal the context net's ``SparsePSNet.level_percentile``).
         family_probs: probabilities of the diffuse / glossy / metallic families among the
             ``train`` materials (each drawn by rejection from ``jmvps.sim.random_material``);
             None = that function's own mix (0.4 / 0.4 / 0.2).
@@ -89,6 +91,7 @@ class TrainDataConfig:
     use_sim: bool = True
     family_probs: Optional[tuple[float, float, float]] = None
     full_ring_prob: float = 0.0
+    level_percentile: int = LEVEL_PERCENTILE
 
 
 class ObservationBatch(NamedTuple):
@@ -101,7 +104,7 @@ class ObservationBatch(NamedTuple):
         normals: ``(B, 3)`` float32 ground-truth unit normals (``n_z > 0``).
         family: ``(B,)`` int8 material family (0 diffuse, 1 glossy, 2 metallic).
         level: ``(B,)`` float32 relative brightness: ``max_k obs_k`` over the lower
-            ``_sparse.LEVEL_PERCENTILE`` quantile of that maximum among the ``samples_per_material``
+            ``level_percentile`` quantile of that maximum among the ``samples_per_material``
             samples sharing the sample's material (the stand-in for a view's pixels;
             ``_sparse.brightness_level``).
     """
@@ -303,7 +306,7 @@ def sample_observations(rng: np.random.Generator, n: int, config: TrainDataConfi
         valid[sl] = ok
         family[sl] = fam
         omax = obs[sl].max(axis=1)
-        ref = lower_quantile_np(omax, LEVEL_PERCENTILE)  # as estimate_normals takes it over a view
+        ref = lower_quantile_np(omax, c.level_percentile)  # as estimate_normals takes it over a view
         if ref is not None:
             level[sl] = np.where(omax > 0, omax / ref, 1.0)
     return ObservationBatch(obs, dirs, valid, normals.astype(np.float32), family, level)

@@ -24,8 +24,8 @@ Pipeline per view (paper Sec. 3.2 (i); DESIGN.md "MC dropout"):
 4. normals rotated back to the camera frame, scattered into ``(H, W, 3)``.
 
 A sparse net with ``context`` (``SparsePSNet.context``; an option, the shipped weights have none) also reads each pixel's
-brightness relative to the view: ``max_k m_k`` over its lower 95th percentile among the mask's
-pixels (``masked_lower_quantile``), taken in the least-squares pass (gated) or in a cheap first
+brightness relative to the view: ``max_k m_k`` over its lower ``net.module.level_percentile``-th
+percentile (default 95) among the mask's pixels (``masked_lower_quantile``), taken in the least-squares pass (gated) or in a cheap first
 pass over the chunks (ungated), so the program's shapes still do not depend on the mask.
 
 Confidence of the networks: ``Lambda = exp(-mean_s angle(n_s, n_mean) / sigma0)`` (``sigma0``
@@ -303,9 +303,11 @@ def _estimate_view(net_params, images, mask, lights, K, seed, *, chunk_size, max
     context = method == "sparse" and bool(getattr(net.module, "context", False))
     occupied = jnp.arange(cap) < count
 
+    percentile = int(getattr(net.module, "level_percentile", LEVEL_PERCENTILE)) if context else LEVEL_PERCENTILE
+
     def view_reference(omax):
-        # the view's (lower) 95th-percentile pixel maximum, the context net's brightness reference
-        return masked_lower_quantile(omax, occupied & (omax > 0), LEVEL_PERCENTILE)
+        # the view's (lower) level_percentile-th pixel maximum, the context net's brightness reference
+        return masked_lower_quantile(omax, occupied & (omax > 0), percentile)
 
     if not gated:
         ref = jnp.float32(1.0)

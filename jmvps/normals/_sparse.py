@@ -30,11 +30,19 @@ are its near-frontal ones whatever the spread of its other normals (the median s
 spread: training samples hold more grazing normals than views). Training takes it over the
 ``samples_per_material`` samples that share one material (``_data``); ``estimate_normals`` over
 the view's mask pixels. It assumes a view shows a range of normals including near-frontal ones
-(an object filling the frame), not e.g. a single tilted plane. Not shipped: a context net
-fine-tuned from the shipped weights reached 6.43 deg on the shared meshes' metallic views
-(8.27 shipped), but the 95th percentile was chosen by comparing the level statistic of the
-validation samples with that of the shared meshes' views (the median, the validation-only
-choice, gave 12 deg there): the figure is not a clean held-out result (session-6 note).
+(an object filling the frame), not e.g. a single tilted plane. The percentile is the net's
+``level_percentile`` (default ``LEVEL_PERCENTILE`` = 95; training data:
+``TrainDataConfig.level_percentile``). Not shipped (the shipped weights have no context): a
+95th-percentile net reached 6.43 deg on the shared meshes' metallic views (8.27 shipped), but
+that percentile had been picked by looking at those views. Chosen honestly on 189 rendered
+procedural views (``evaluate/choose_level_percentile.py``; random non-preset materials, seeds >=
+1e6) among nets fine-tuned with 50 / 75 / 95 / 99, the median wins (family-mean error 4.00 deg,
+no context 4.12, 95th 4.47; metallic 9.23 / 9.63 / 10.70) and gives 11.46 deg on the shared
+meshes' metallic views (no context 8.27): not shipped. No percentile clearly helps on the
+validation metals (per-view change vs no context: 50 -0.40 +- 0.39, 95 +1.06 +- 0.49, 99 +0.41
++- 0.32 deg); the high ones lose on polished metals (roughness < 0.3: 95 +4.3 deg) and even
+without those change it by only +0.13 +- 0.51 (95) / -0.37 +- 0.27 (99), far from the -1.8 deg
+the 95th-percentile net showed on the shared meshes (session 7).
 
 Dropout (rate ``dropout_rate``) sits only in the head, so an S-sample MC-dropout pass costs one
 trunk evaluation plus S small heads (the uncertainty is that of the head's weights, the part that
@@ -110,12 +118,16 @@ class SparsePSNet(nn.Module):
     Use ``apply(params, ..., method=SparsePSNet.trunk)`` once and
     ``apply(params, ..., method=SparsePSNet.head)`` per MC sample; ``__call__`` does both.
     ``context``: the trunk also reads ``level`` (see the module docstring; None = level 1).
+    ``level_percentile``: the percentile of the view's pixel maxima that ``level`` divides by
+    (``estimate_normals`` reads it from here; training data: ``TrainDataConfig.level_percentile``;
+    stored in the weights' ``meta["arch"]``; no parameters depend on it).
     """
 
     width: int = 64
     hidden: int = 96
     head_hidden: int = 48
     context: bool = False
+    level_percentile: int = LEVEL_PERCENTILE
 
     def setup(self):
         self.phi1 = nn.Dense(self.width)

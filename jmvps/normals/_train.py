@@ -103,7 +103,8 @@ def train_network(
 
     Args:
         init: start from this network's parameters (fine-tuning; its ``arch`` must be ``arch``,
-            up to a sparsenet gaining ``context``: the new input starts with zero weights)
+            up to a sparsenet gaining ``context`` (and its ``level_percentile``): the new input
+            starts with zero weights)
             instead of a fresh initialisation; ``meta["init"]`` then records its steps and wall time.
         rotations: sparsenet only: test-time rotations stored as ``meta["rotations"]`` (the
             default of ``estimate_normals``); validation and ``sigma0`` use them.
@@ -117,8 +118,10 @@ def train_network(
     key = jax.random.PRNGKey(config.seed)
     key, k_init = jax.random.split(key)
     module, params = init_model(name, k_init, arch)
+    if getattr(module, "context", False) and module.level_percentile != data.level_percentile:
+        raise ValueError(f"the context net's level_percentile {module.level_percentile} differs from the data's {data.level_percentile}")
     if init is not None:
-        strip = lambda a: {k: v for k, v in dict(a or {}).items() if k != "context"}  # noqa: E731
+        strip = lambda a: {k: v for k, v in dict(a or {}).items() if k not in ("context", "level_percentile")}  # noqa: E731
         if init.name != name or strip(init.meta.get("arch")) != strip(arch):
             raise ValueError(f"init network {init.name} {init.meta.get('arch')} does not match {name} {arch}")
         params = _extend_params(init.params, params)

@@ -23,14 +23,15 @@ def _plain_lower_quantile(x, percent=LEVEL_PERCENTILE):
     return s[((len(s) - 1) * percent) // 100]
 
 
-def _context_net(seed=0):
+def _context_net(seed=0, percentile=LEVEL_PERCENTILE):
     """A fresh context SparsePSNet with random output and level weights (so both act)."""
-    module, params = init_model("sparsenet", jax.random.PRNGKey(seed), {"context": True})
+    arch = {"context": True, "level_percentile": percentile}
+    module, params = init_model("sparsenet", jax.random.PRNGKey(seed), arch)
     p = params["params"]
     p["out"]["kernel"] = 0.3 * jax.random.normal(jax.random.PRNGKey(seed + 1), p["out"]["kernel"].shape)
     k = p["rho1"]["kernel"]
     p["rho1"]["kernel"] = k.at[-1].set(2.0 * jax.random.normal(jax.random.PRNGKey(seed + 2), k.shape[1:]))
-    return Pretrained("sparsenet", module, params, {"dropout_rate": 0.2, "sigma0": 0.05, "arch": {"context": True}})
+    return Pretrained("sparsenet", module, params, {"dropout_rate": 0.2, "sigma0": 0.05, "arch": arch})
 
 
 @pytest.mark.parametrize("q", [50, LEVEL_PERCENTILE])
@@ -44,22 +45,23 @@ def test_masked_lower_quantile_matches_plain_sort(q):
     assert float(masked_lower_quantile(jnp.zeros(5), jnp.zeros(5, bool), q)) == 1.0
 
 
-def test_training_level_is_max_over_group_quantile():
-    cfg = TrainDataConfig(use_sim=False, samples_per_material=16)
+@pytest.mark.parametrize("q", [50, LEVEL_PERCENTILE])
+def test_training_level_is_max_over_group_quantile(q):
+    cfg = TrainDataConfig(use_sim=False, samples_per_material=16, level_percentile=q)
     b = sample_observations(np.random.default_rng(3), 48, cfg)
     for g in range(3):
         sl = slice(16 * g, 16 * (g + 1))
         omax = [max(o for o, v in zip(row, ok) if v) for row, ok in zip(b.obs[sl], b.valid[sl])]
-        ref = _plain_lower_quantile([m for m in omax if m > 0])
+        ref = _plain_lower_quantile([m for m in omax if m > 0], q)
         np.testing.assert_allclose(b.level[sl], [m / ref if m > 0 else 1.0 for m in omax], rtol=1e-6)
 
 
-@pytest.mark.parametrize("gate", [None, 0.7])
-def test_view_level_reference_is_the_mask_quantile(gate):
-    """estimate_normals feeds the context net ``max_k m_k / its 95th percentile over the mask``; equal to
-    the per-pixel core given that level from plain code, and different from level 1 (so the
-    check is not vacuous)."""
-    net = _context_net()
+@pytest.mark.parametrize("gate,q", [(None, LEVEL_PERCENTILE), (0.7, LEVEL_PERCENTILE), (0.7, 50)])
+def test_view_level_reference_is_the_mask_quantile(gate, q):
+    """estimate_normals feeds the context net ``max_k m_k / its level_percentile-th percentile over
+    the mask``; equal to the per-pixel core given that level from plain code, and different from
+    level 1 (so the check is not vacuous)."""
+    net = _context_net(percentile=q)
     H, W, L = 7, 9, 8
     rng = np.random.default_rng(4)
     a = 0.3 + 2 * np.pi * np.arange(L) / L
@@ -74,7 +76,7 @@ def test_view_level_reference_is_the_mask_quantile(gate):
     n2, c2 = estimate_normals(images, lights, mask, key=key, net=net, ls_gate=gate, chunk_size=16)
     idx, obs, dirs, valid, R = prepare_pixels(images, lights, mask)
     omax = np.max(np.where(np.asarray(valid), np.asarray(obs), 0.0), -1)
-    level = omax / _plain_lower_quantile(omax[omax > 0])
+    level = omax / _plain_lower_quantile(omax[omax > 0], q)
     pid, seed = jnp.asarray(idx, jnp.int32), seed_from_key(key)
     n1, c1, _ = estimate_normals_pixels(obs, dirs, valid, pid, seed, net=net, ls_gate=gate, level=jnp.asarray(level, jnp.float32))
     n0, _, _ = estimate_normals_pixels(obs, dirs, valid, pid, seed, net=net, ls_gate=gate)
@@ -99,3 +101,11 @@ def test_extended_params_keep_the_old_function():
     n1, _, _ = estimate_normals_pixels(*args, net=net1, ls_gate=None, level=jnp.asarray(rng.uniform(0.1, 10.0, 32), jnp.float32))
     np.testing.assert_allclose(np.asarray(n0), np.asarray(n1), atol=1e-6)
     assert fresh["params"]["rho1"]["kernel"].shape[0] == params0["params"]["rho1"]["kernel"].shape[0] + 1
+
+
+def test_training_rejects_a_level_percentile_the_data_does_not_use():
+    from jmvps.normals import TrainConfig, train_network
+
+    with pytest.raises(ValueError, match="level_percentile"):
+        train_network("sparsenet", TrainConfig(steps=1, pool_size=0, batch_size=8), TrainDataConfig(use_sim=False),
+                      arch={"context": True, "level_percentile": 50}, log=lambda s: None, val_num=8)
