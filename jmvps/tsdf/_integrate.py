@@ -33,6 +33,14 @@ software-pipelined loop in the same process: 36.1 -> 16.6 ms CPU per frame (medi
 defaults, 62.5 -> ~35 ms with ``fuse_normals``, bit-identical volumes; ``bench_tsdf.py``: 0.95x
 Open3D's VoxelBlockGrid wall time per frame (0.97x its CPU time), 2.05x with ``fuse_normals``.
 XLA:CPU's legacy emitters (``--xla_cpu_use_fusion_emitters=false``) make this loop slower (22 ms).
+Then (per-op times from ``jax.profiler``, 20th percentiles at load 7-8): the block candidates
+written per axis and scattered list by list (2.3 -> ~1 ms), the far-crossing lists only when
+needed, the block corners computed per chunk instead of for the whole 32768-entry active list
+(0.26 ms), the block count taken from ``_compact``, ``block_surface`` from a float min of the
+new TSDF (0.6 -> 0.15 ms per frame) and the next chunk's features gathered after the update
+(one carry copy fewer): 15.1 -> 12.3 ms CPU per frame (median, 4 alternating rounds in one
+process, load 8), 39.0 -> 33.0 ms with ``fuse_normals``, 34.6 -> 28.8 ms with the depth slope
+and the 2-voxel behind band; bit-identical volumes in all three.
 """
 
 from __future__ import annotations
@@ -88,8 +96,11 @@ def _valid_pixels(depth, mask, weight, ok):
 
 def _band_candidates(state: TsdfVolume, d, K, T_world_cam):
     """Blocks crossed by the truncation segments of every ``touch_stride``-th pixel (rows and
-    columns), ``(8 * H * W / S**2,)`` ids (``G**3`` = none), and a flag for segments longer than 2
-    blocks along an axis (their middle blocks are missed).
+    columns): ``(near, far, needs_far, coarse)``, where ``near`` is a list of 5
+    ``(H * W / S**2,)`` int32 id arrays (``G**3`` = none), ``far()`` computes 3 more (the
+    second crossings of segments spanning 3 blocks along an axis; all none unless
+    ``needs_far``), and ``coarse`` flags segments longer than that (their middle blocks are
+    missed).
 
     The segment is the pixel's centre ray between depths ``d - mu`` and ``d + mu`` (Open3D's
     ``VoxelBlockGrid`` samples the same segment at 4 points). Its blocks are those of its two
@@ -98,6 +109,13 @@ def _band_candidates(state: TsdfVolume, d, K, T_world_cam):
     stride ``S > 1`` only every S-th pixel activates blocks (Open3D's default is 4): S**2 times
     fewer candidates and fewer blocks per frame, at the price of band voxels near block edges
     that this frame leaves to its neighbours.
+
+    Written per axis on ``(H/S, W/S)`` planes (no ``(..., 3)`` arrays, no concatenation): each
+    list is scattered on its own, from its own plain elementwise pass. The earlier single
+    concatenated ``(8 H W / S**2,)`` list, built with ``.at[..., k].set`` on 3-vectors, took
+    0.8 ms for the concatenation and 0.6 ms for the six 3-vector updates (250^2, per-op 20th
+    percentiles at load 7-8); now ~0.45 ms for the 5 near lists and ~0.3 ms for the far ones
+    where needed. Same ids.
     """
     cfg = state.config
     H, W = d.shape
@@ -108,37 +126,62 @@ def _band_candidates(state: TsdfVolume, d, K, T_world_cam):
     S = cfg.touch_stride
     d = d[::S, ::S]
     ray = _rotate(pixel_rays(K, H, W)[::S, ::S], R.T)  # (H/S, W/S, 3) world direction per unit depth
-    z0 = jnp.maximum(d - mu, 0.0)[..., None]
-    z1 = (d + mu)[..., None]
-    q0 = (t + z0 * ray - state.origin) / block_m  # segment ends in block units
-    q1 = (t + z1 * ray - state.origin) / block_m
-    b0, b1 = jnp.floor(q0), jnp.floor(q1)
+    z0 = jnp.maximum(d - mu, 0.0)
+    z1 = d + mu
+    q0 = [(t[k] + z0 * ray[..., k] - state.origin[k]) / block_m for k in range(3)]  # segment ends, block units
+    q1 = [(t[k] + z1 * ray[..., k] - state.origin[k]) / block_m for k in range(3)]
+    b0 = [jnp.floor(q) for q in q0]
+    b1 = [jnp.floor(q) for q in q1]
+    dq = [q1[k] - q0[k] for k in range(3)]
+    gap = [jnp.abs(b1[k] - b0[k]) for k in range(3)]
     has = d > 0
 
     def block_id(b, ok):
-        inside = ok & jnp.all((b >= 0) & (b <= G - 1), -1)
-        bi = jnp.clip(b, 0, G - 1).astype(jnp.int32)
-        return jnp.where(inside, (bi[..., 0] * G + bi[..., 1]) * G + bi[..., 2], G**3).reshape(-1)
+        inside = ok
+        for bk in b:
+            inside = inside & (bk >= 0) & (bk <= G - 1)
+        bi = [jnp.clip(bk, 0, G - 1).astype(jnp.int32) for bk in b]
+        return jnp.where(inside, (bi[0] * G + bi[1]) * G + bi[2], G**3).reshape(-1)
 
-    ids = [block_id(b0, has), block_id(b1, has)]
-    dq = q1 - q0
+    def crossing(k, j):
+        """The block just past the segment's j-th crossing of a block boundary normal to axis k."""
+        crosses = gap[k] >= j
+        plane = jnp.minimum(b0[k], b1[k]) + j
+        s = (plane - q0[k]) / jnp.where(crosses, dq[k], 1.0)
+        s = jnp.clip(s + 1e-4, 0.0, 1.0)
+        b = [jnp.where(dq[k] > 0, plane, plane - 1.0) if m == k else jnp.floor(q0[m] + s * dq[m]) for m in range(3)]
+        return block_id(b, has & crosses)
+
+    # The segment is at most 2 mu long, so at most 2 crossings per axis; a second one needs a
+    # segment longer than a block along the axis (2 mu |ray_k| > B voxels, rays near a world
+    # axis at 4 voxels of truncation in 8^3 blocks): those 3 lists are computed only when some
+    # pixel needs them (24 of the bunny capture's 36 frames at 512^3).
+    near = [block_id(b0, has), block_id(b1, has)] + [crossing(k, 1) for k in range(3)]
+    wide = jnp.zeros_like(has)
+    far_gap = jnp.zeros_like(has)
     for k in range(3):
-        first = jnp.minimum(b0[..., k], b1[..., k])
-        gap = jnp.abs(b1[..., k] - b0[..., k])
-        for j in (1, 2):  # the segment is shorter than 2 blocks, so at most 2 crossings per axis
-            crosses = gap >= j
-            plane = first + j
-            s = (plane - q0[..., k]) / jnp.where(crosses, dq[..., k], 1.0)
-            s = jnp.clip(s + 1e-4, 0.0, 1.0)[..., None]
-            b = jnp.floor(q0 + s * dq).at[..., k].set(jnp.where(dq[..., k] > 0, plane, plane - 1.0))
-            ids.append(block_id(b, has & crosses))
-    coarse = jnp.any(has & jnp.any(jnp.abs(b1 - b0) > 2, -1))
-    return jnp.concatenate(ids), coarse
+        wide = wide | (gap[k] >= 2)
+        far_gap = far_gap | (gap[k] > 2)
+    return near, lambda: [crossing(k, 2) for k in range(3)], jnp.any(has & wide), jnp.any(has & far_gap)
+
+
+def _touched_blocks(state: TsdfVolume, d, K, T_world_cam):
+    """``(G**3,)`` bool flags of the blocks ``_band_candidates`` lists, and its ``coarse`` flag."""
+    near, far, needs_far, coarse = _band_candidates(state, d, K, T_world_cam)
+
+    def mark(touched, lists):
+        for cand in lists:
+            touched = touched.at[cand].set(True, mode="drop")
+        return touched
+
+    touched = mark(jnp.zeros((state.config.num_grid_blocks,), bool), near)
+    touched = lax.cond(needs_far, lambda f: mark(f, far()), lambda f: f, touched)
+    return touched, coarse
 
 
 def _compact(flags, size):
     """Indices of the True entries of a 1-D bool array, in increasing order, padded with -1 to
-    ``size`` (the first ``size`` of them when there are more).
+    ``size`` (the first ``size`` of them when there are more), and the number of True entries.
 
     The flags are packed 32 to a word; output entry ``k`` takes the last non-empty word whose
     first entry's rank is at most ``k`` (a running maximum over the output) and finds its bit by
@@ -164,7 +207,7 @@ def _compact(flags, size):
         trial = pos + step
         below = lax.population_count(w & ((jnp.uint32(1) << trial) - 1)).astype(jnp.int32)
         pos = jnp.where(below <= rank, trial, pos)
-    return jnp.where(k < upto[-1], word * 32 + pos.astype(jnp.int32), -1)
+    return jnp.where(k < upto[-1], word * 32 + pos.astype(jnp.int32), -1), upto[-1]
 
 
 def active_blocks(state: TsdfVolume, depth, mask, K, T_world_cam):
@@ -186,9 +229,9 @@ def active_blocks(state: TsdfVolume, depth, mask, K, T_world_cam):
     K = jnp.asarray(K, jnp.float32)
     T_world_cam = jnp.asarray(T_world_cam, jnp.float32)
     valid, d, _ = _valid_pixels(depth, jnp.asarray(mask, bool), jnp.ones_like(depth), pose_is_rigid(T_world_cam))
-    cand, coarse = _band_candidates(state, d, K, T_world_cam)
-    touched = jnp.zeros((state.config.num_grid_blocks,), bool).at[cand].set(True, mode="drop")
-    return _compact(touched, state.config.active), jnp.sum(touched, dtype=jnp.int32), coarse
+    touched, coarse = _touched_blocks(state, d, K, T_world_cam)
+    ids, count = _compact(touched, state.config.active)
+    return ids, count, coarse
 
 
 def _allocate(state: TsdfVolume, ids):
@@ -321,10 +364,8 @@ def _integrate_impl(state: TsdfVolume, depth, mask, K, T_world_cam, weight, norm
     T_safe = jnp.where(ok, T_world_cam, jnp.eye(4, dtype=jnp.float32))
     valid, d, w_img = _valid_pixels(depth, mask, jnp.broadcast_to(weight, depth.shape), ok)
 
-    cand, coarse = _band_candidates(state, d, K, T_safe)
-    touched = jnp.zeros((cfg.num_grid_blocks,), bool).at[cand].set(True, mode="drop")
-    n_touched = jnp.sum(touched, dtype=jnp.int32)
-    ids = _compact(touched, cfg.active)
+    touched, coarse = _touched_blocks(state, d, K, T_safe)
+    ids, n_touched = _compact(touched, cfg.active)
     state, slots, coords, refused = _allocate(state, ids)
     n_active = jnp.minimum(n_touched, cfg.active)
 
@@ -348,14 +389,10 @@ def _integrate_impl(state: TsdfVolume, depth, mask, K, T_world_cam, weight, norm
     R_cw, t_cw = _camera_from_world(T_safe)
     vs = state.voxel_size
     off = _rotate((_local_offsets(B) + 0.5) * vs, R_cw.T)  # (V, 3) voxel offsets in its block
-    base = _rotate(state.origin + coords.astype(jnp.float32) * (B * vs), R_cw.T) + t_cw  # (A, 3)
     n_pad = -(-cfg.active // CH) * CH + 2 * CH  # room for the loop's look-ahead
     slots = jnp.concatenate([slots, jnp.full((n_pad - cfg.active,), C, jnp.int32)])
-    base = jnp.concatenate([base, jnp.zeros((n_pad - cfg.active, 3), jnp.float32)])
+    coords = jnp.concatenate([coords, jnp.zeros((n_pad - cfg.active, 3), jnp.int32)])
     fx, fy, skew, cx, cy = K[0, 0], K[1, 1], K[0, 1], K[0, 2], K[1, 2]
-
-    def chunk(a, c):
-        return lax.dynamic_slice_in_dim(a, c * CH, CH)
 
     def project(b):
         """Depth and sub-pixel position of the voxels of blocks at camera-frame corners ``b`` (CH, 3)."""
@@ -363,6 +400,15 @@ def _integrate_impl(state: TsdfVolume, depth, mask, K, T_world_cam, weight, norm
         inv_z = 1.0 / jnp.where(z > 1e-6, z, 1.0)
         yn = y * inv_z
         return z, fx * x * inv_z + skew * yn + cx, fy * yn + cy
+
+    def chunk(a, c):
+        return lax.dynamic_slice_in_dim(a, c * CH, CH)
+
+    def corners(c):
+        """Camera-frame lower corners ``(CH, 3)`` of chunk ``c``'s blocks (a small fusion: only
+        ``CH`` rows are computed, not the whole active list)."""
+        lo = state.origin + chunk(coords, c).astype(jnp.float32) * (B * vs)
+        return _rotate(lo, R_cw.T) + t_cw
 
     def features(b):
         """The table rows at each voxel's nearest pixel (pixel-centre convention ``u = floor(x + 0.5)``;
@@ -377,19 +423,28 @@ def _integrate_impl(state: TsdfVolume, depth, mask, K, T_world_cam, weight, norm
     # the loop carry (sliced / gathered in iteration c - 1): an operand computed in the same
     # iteration would be fused into the arithmetic, and XLA:CPU emits scalar (unvectorised)
     # code for a fusion with a dynamic slice or a gather (module docstring, "Speed").
+    # ``block_surface`` is read off the new TSDF alone: ``T < 1`` implies ``W > 0`` (a voxel
+    # starts at ``T = 1, W = 0`` and every update that moves T adds a weight ``w > 0``), so
+    # ``min(T_new) < 1`` is ``any((W_new > 0) & (T_new < 1))`` without recomputing ``W_new``
+    # (that recomputation, fused into the bool reduction, cost 0.6 ms per frame, this 0.15 ms).
+    # Not tried again: a ``lax.cond`` running the active-list work at a quarter of its length
+    # for small frames copied the 268 MB pool into the branch (195 ms per frame).
     def body(c, carry):
         pool, surface, s_c, b_c, fe_c, s_n, b_n = carry
         rows = jnp.take(pool, s_c, axis=0, mode="clip")
-        fe_n = features(b_n)
         z, uf, vf = project(b_c)
         out = _update_channels(cfg, [rows[:, k] for k in range(F)], fe_c, z, uf, vf, mu, has_weight, frame_weight)
         pool = pool.at[s_c].set(jnp.stack(out, axis=1), mode="drop")
-        in_band = jnp.any((out[1] > 0) & (out[0] < 1.0), axis=-1)
+        in_band = jnp.min(out[0], axis=-1) < 1.0
+        # The next chunk's features are gathered after this chunk's update (a data dependency:
+        # + 0 * one of its TSDF values, finite in [-1, 1]), so fe_c is dead when fe_n is written
+        # and the carry needs one copy fewer.
+        fe_n = features(b_n + 0.0 * out[0][0, 0])
         surface = surface.at[s_c].set(in_band, mode="drop")
-        return pool, surface, s_n, b_n, fe_n, chunk(slots, c + 2), chunk(base, c + 2)
+        return pool, surface, s_n, b_n, fe_n, chunk(slots, c + 2), corners(c + 2)
 
-    b0 = chunk(base, 0)
-    carry = (state.voxels, state.block_surface, chunk(slots, 0), b0, features(b0), chunk(slots, 1), chunk(base, 1))
+    b0 = corners(0)
+    carry = (state.voxels, state.block_surface, chunk(slots, 0), b0, features(b0), chunk(slots, 1), corners(1))
     n_chunks = (n_active + CH - 1) // CH
     pool, surface = lax.fori_loop(0, n_chunks, body, carry)[:2]
 

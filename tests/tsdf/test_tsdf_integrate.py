@@ -134,11 +134,20 @@ def test_sparse_equals_dense_reference_on_random_depths(asym_camera, chunk_block
     np.testing.assert_allclose(V[observed], V_ref[observed], rtol=1e-4, atol=2e-5)
 
 
-def test_active_blocks_are_the_blocks_crossed_by_the_truncation_segments(asym_camera):
-    state = _volume(64)
-    K, H, W, T = _camera(asym_camera, 0.4)
+@pytest.mark.parametrize("truncation", [4.0, 7.0])
+def test_active_blocks_are_the_blocks_crossed_by_the_truncation_segments(asym_camera, truncation):
+    # truncation 7 voxels: segments of 1.75 blocks, some spanning 3 blocks along an axis (the
+    # second crossings, computed only when a frame has such pixels; here 2 blocks only they
+    # reach); 4: none.
+    from jmvps.tsdf._integrate import _band_candidates
+
+    state = _volume(64, truncation_voxels=truncation)
+    K, H, W, T = _camera(asym_camera, 0.0 if truncation > 4 else 0.4)
     depth, mask = _wavy_depth(K, H, W, T, seed=3)
     active, count = _active_set(state, depth, mask, K, T)
+    d = np.where(mask & np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
+    needs_far = _band_candidates(state, jnp.asarray(d), jnp.asarray(K, jnp.float32), jnp.asarray(T, jnp.float32))[2]
+    assert bool(needs_far) == (truncation > 4)
     # Brute force: march each valid pixel's centre-ray segment [d - mu, d + mu] finely.
     cfg = state.config
     mu = cfg.truncation_voxels * float(state.voxel_size)
@@ -375,4 +384,6 @@ def test_compact_lists_the_true_entries_in_order(n, size, p):
     expected = np.full(size, -1)
     first = np.flatnonzero(flags)[:size]  # more True entries than size: the first size of them
     expected[:len(first)] = first
-    np.testing.assert_array_equal(np.asarray(jax.jit(_compact, static_argnums=1)(jnp.asarray(flags), size)), expected)
+    ids, count = jax.jit(_compact, static_argnums=1)(jnp.asarray(flags), size)
+    np.testing.assert_array_equal(np.asarray(ids), expected)
+    assert int(count) == int(flags.sum())
