@@ -19,6 +19,16 @@ half the weight of one full-weight sample. With the behind band, voxels observed
 "behind" samples (weight ``behind_weight`` = 0.01 per view) are not trusted with the surface: on
 open meshes seen from inside (the teapot's and the beetle's open bottoms) a single grazing view
 from the other side otherwise flips a few of them and leaves bubbles ~mu behind the surface.
+``--max-edge-step`` (off by default): ``extract_mesh(max_edge_step=...)``, which leaves out cells
+whose TSDF steps by more than that many voxels along a crossed edge. The beetle is an open shell
+seen from both sides over ~95 % of its surface: there the two behind bands overlap in a plateau
+near 0 (+-2 voxels) that ends in a step to the other side's "in front" values, meshed as a second
+surface ~2 voxels (0.37 mm) off the sheet; its Chamfer (0.141 mm) is mostly that. Measured with
+2 voxels (``results/tsdf_edge_step.json`` against ``results/eval_tsdf.json``, 500k samples):
+beetle F 0.9901 -> 0.9916, CD 0.141 -> 0.108 mm; bunny F 0.9996 -> 0.9990, CD 0.092 -> 0.076;
+teapot 0.9983 -> 0.9972, CD 0.097 -> 0.074; spot 0.9998 -> 0.9992, CD 0.068 -> 0.069; suzanne
+0.9990 -> 0.9951, CD 0.078 -> 0.082 (real surface cells with larger steps, near thin parts and
+grazing views, are lost too), so it stays off.
 
 Usage:
     python evaluate/eval_tsdf.py [--meshes DIR] [--resolution 512] [--samples 2000000]
@@ -96,6 +106,9 @@ def main():
     parser.add_argument("--front-weight", type=float, default=1.0)
     parser.add_argument("--weight-threshold", type=float, default=0.5,
                         help="extract_mesh weight_threshold: cells with a corner below it are not meshed")
+    parser.add_argument("--max-edge-step", type=float, default=None,
+                        help="extract_mesh max_edge_step (voxels): cells with a larger TSDF step along a crossed edge "
+                             "are not meshed (the step at the edge of a two-sided sheet's band); default: off")
     parser.add_argument("--plain", action="store_true", help="library defaults: no depth slope, full behind band")
     parser.add_argument("--only", default=None, help="comma-separated mesh names to evaluate")
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "eval_tsdf.json"))
@@ -131,7 +144,8 @@ def main():
             jax.block_until_ready(state.voxels)
             times.append(time.perf_counter() - t0)
         t0, c0 = time.perf_counter(), time.process_time()
-        ours = tsdf.extract_mesh(state, method="blocks", weight_threshold=args.weight_threshold)
+        ours = tsdf.extract_mesh(state, method="blocks", weight_threshold=args.weight_threshold,
+                                 max_edge_step=args.max_edge_step)
         t_mesh, c_mesh = time.perf_counter() - t0, time.process_time() - c0
         visibility = dict(depths=depths, masks=masks, K=K, T_world_cams=poses, tolerance=0.5e-3)
         row = {

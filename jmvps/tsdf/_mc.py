@@ -95,7 +95,7 @@ def case_table():
     return table
 
 
-def marching_cubes_blocks(values, valid, block_coords, block_size: int, neighbour_slot):
+def marching_cubes_blocks(values, valid, block_coords, block_size: int, neighbour_slot, cell_valid=None):
     """Marching cubes over voxel blocks laid out as tiles.
 
     Args:
@@ -107,6 +107,8 @@ def marching_cubes_blocks(values, valid, block_coords, block_size: int, neighbou
         block_size: ``B``.
         neighbour_slot: callable mapping ``(m, 3)`` block coordinates to tile indices (-1 if
             none): used to find the owner tile of vertices on the tiles' +x/+y/+z faces.
+        cell_valid: optional ``(n, B, B, B)`` bool, cells (by lower corner) that may be meshed
+            besides the ``valid`` rule; None = all.
 
     Returns:
         ``(verts, faces)``: ``(V, 3)`` float64 vertices in voxel coordinates (voxel ``g`` at
@@ -126,6 +128,8 @@ def marching_cubes_blocks(values, valid, block_coords, block_size: int, neighbou
         sl = (slice(None), slice(dx, dx + B), slice(dy, dy + B), slice(dz, dz + B))
         case |= neg[sl] << np.uint8(c)
         ok &= ok8[sl]
+    if cell_valid is not None:
+        ok &= cell_valid.view(np.uint8)
     cell = np.flatnonzero((ok != 0) & (case != 0) & (case != 255))
     if len(cell) == 0:
         return np.zeros((0, 3)), np.zeros((0, 3), np.int64)

@@ -15,6 +15,7 @@ separated by masked cells, in one call of scikit-image's Lewiner marching cubes 
 
 from __future__ import annotations
 
+from typing import Optional
 
 import jax
 import jax.numpy as jnp
@@ -103,7 +104,26 @@ def _vertex_normals(vertices, faces):
     return np.where(length > 0, nrm / np.where(length > 0, length, 1.0), np.array([0.0, 0.0, 1.0]))
 
 
-def _skimage_cubes(tsdf, observed, coords, B, R):
+def _cell_max_step(tsdf):
+    """``(n, B, B, B)``: per cell, the largest TSDF difference along those of its 12 edges whose
+    ends differ in sign (0 for a cell the surface does not cross), from ``(n, B+1, B+1, B+1)``
+    tiles."""
+    neg = tsdf < 0
+    out = None
+    for axis in (1, 2, 3):
+        lo, hi = [slice(None)] * 4, [slice(None)] * 4
+        lo[axis], hi[axis] = slice(0, -1), slice(1, None)
+        step = np.where(neg[tuple(lo)] != neg[tuple(hi)], np.abs(tsdf[tuple(hi)] - tsdf[tuple(lo)]), 0.0)
+        for other in (1, 2, 3):  # the cell's 4 edges along `axis`: the max over the other two axes
+            if other != axis:
+                lo, hi = [slice(None)] * 4, [slice(None)] * 4
+                lo[other], hi[other] = slice(0, -1), slice(1, None)
+                step = np.maximum(step[tuple(lo)], step[tuple(hi)])
+        out = step if out is None else np.maximum(out, step)
+    return out
+
+
+def _skimage_cubes(tsdf, observed, coords, B, R, cell_valid=None):
     """The tiles on a lattice, one call of scikit-image's Lewiner marching cubes with the cell
     mask, vertices merged on their grid edges; ``(grid vertices, faces, normals)``."""
     n = len(coords)
@@ -113,6 +133,8 @@ def _skimage_cubes(tsdf, observed, coords, B, R):
     cell = observed[:, :-1] & observed[:, 1:]  # all 8 corners, one axis at a time
     cell = cell[:, :, :-1] & cell[:, :, 1:]
     cell = cell[:, :, :, :-1] & cell[:, :, :, 1:]
+    if cell_valid is not None:
+        cell &= cell_valid
     T = B + 1
     # Tiles sit on an m x m x m lattice (not in one long row) so that float32 vertex positions
     # keep ~1e-5 voxel precision; empty lattice places are masked out. Written straight through
@@ -144,7 +166,8 @@ def _skimage_cubes(tsdf, observed, coords, B, R):
     return grid, faces, normals
 
 
-def extract_mesh(state: TsdfVolume, *, weight_threshold: float = 0.0, method: str = "skimage") -> trimesh.Trimesh:
+def extract_mesh(state: TsdfVolume, *, weight_threshold: float = 0.0, method: str = "skimage",
+                 max_edge_step: Optional[float] = None) -> trimesh.Trimesh:
     """Extracts the zero level set as a triangle mesh.
 
     Args:
@@ -161,6 +184,21 @@ def extract_mesh(state: TsdfVolume, *, weight_threshold: float = 0.0, method: st
             vertex per grid edge; not shown faster than scikit-image yet: 0.62-0.84 s vs
             0.51-0.73 s CPU on the beetle in one loaded run). Both mesh the same cells and put
             the vertices at the same places; they differ only in how ambiguous cells are split.
+        max_edge_step: a cell is meshed only if, along each of its edges that the surface
+            crosses (ends of opposite sign), the two voxels' signed distances differ by at most
+            this many voxels (None: no limit). In a distance field they differ by at most one
+            voxel; a larger step is where the field is no distance: the edge of the band around
+            a sheet seen from both sides (an open shell seen from inside and out, like the
+            beetle), where the two sides' full-weight behind bands (``TsdfConfig.behind_voxels``)
+            overlap in a plateau near 0 and end in a step to the other side's "in front" values.
+            That step would mesh as a second surface about ``behind_voxels`` off the sheet;
+            without it the sheet keeps only the crossings inside the plateau, and where the
+            plateau has none (its sign is the balance of the two sides' views) that bit of sheet
+            is lost, as are real surface cells with larger steps (thin parts, grazing views).
+            Meant for normal distances (``depth_slope``); projective distances (the default)
+            stretch by 1/cos of the viewing angle. Measured with 2 voxels on the 36-view GT
+            captures (``evaluate/eval_tsdf.py --max-edge-step 2``): beetle Chamfer 0.141 ->
+            0.108 mm, F 0.990 -> 0.992, but suzanne F 0.999 -> 0.995; adds up to ~1 s CPU (bunny).
 
     Returns:
         A ``trimesh.Trimesh`` with vertices in world metres, faces oriented outwards (towards
@@ -184,9 +222,12 @@ def extract_mesh(state: TsdfVolume, *, weight_threshold: float = 0.0, method: st
     tsdf, observed, coords = tsdf[keep], observed[keep], coords[keep]
     if len(coords) == 0:
         return empty
+    cell_valid = None
+    if max_edge_step is not None:
+        cell_valid = _cell_max_step(tsdf) <= float(max_edge_step) / cfg.truncation_voxels
     if method == "skimage":
         try:
-            grid, faces, normals = _skimage_cubes(tsdf, observed, coords, B, cfg.resolution + 2)
+            grid, faces, normals = _skimage_cubes(tsdf, observed, coords, B, cfg.resolution + 2, cell_valid)
         except (ValueError, RuntimeError):
             return empty
     else:
@@ -198,7 +239,7 @@ def extract_mesh(state: TsdfVolume, *, weight_threshold: float = 0.0, method: st
             bc = np.clip(bc, 0, G - 1)
             return np.where(inside, lookup[(bc[:, 0] * G + bc[:, 1]) * G + bc[:, 2]], -1)
 
-        grid, faces = marching_cubes_blocks(tsdf, observed, coords, B, tile_of)
+        grid, faces = marching_cubes_blocks(tsdf, observed, coords, B, tile_of, cell_valid)
         if len(faces) == 0:
             return empty
         normals = None

@@ -176,6 +176,36 @@ def test_narrow_behind_band_keeps_a_two_sided_sheet_close():
     assert np.percentile(offsets[None], 99) > np.percentile(offsets[1.5], 99)
 
 
+def test_max_edge_step_removes_the_band_edge_of_a_two_sided_sheet():
+    """A sheet seen from both sides (3 views on one side, 2 on the other) with a 2-voxel behind
+    band and normal distances: the band's plateau near 0 ends in a step to the other side's "in
+    front" values, meshed as a second surface about 2 voxels off the sheet; max_edge_step=2
+    voxels leaves most of it out and keeps the sheet, for both marching cubes. A plane seen from one
+    side (a distance field, steps of at most 1 voxel) loses nothing."""
+    normal = np.array([0.3, 0.1, 1.0]) / np.linalg.norm([0.3, 0.1, 1.0])
+    state = _sheet_views(tsdf.init(BOUNDS, 64, behind_voxels=2.0, depth_slope=True), normal)
+    vs = float(state.voxel_size)
+    for method in ("blocks", "skimage"):
+        offsets = {}
+        for step in (None, 2.0):
+            mesh = tsdf.extract_mesh(state, method=method, max_edge_step=step)
+            central = np.linalg.norm(mesh.vertices, axis=1) < 0.012
+            assert central.sum() > 300
+            offsets[step] = np.abs(mesh.vertices[central] @ normal) / vs
+        far = {step: np.mean(off > 1.5) for step, off in offsets.items()}
+        assert far[None] > 0.2  # the second surface, at the band's edge (measured 0.35)
+        assert far[2.0] < 0.25 * far[None]  # mostly gone (measured 0.04)
+    T = look_at([0.02, 0.0, 0.1], [0.0, 0.0, 0.0], up=(0.0, 1.0, 0.0))
+    plane = tsdf.init(BOUNDS, 64, behind_voxels=2.0, depth_slope=True)
+    plane = tsdf.integrate(plane, _plane_depth(T, np.zeros(3), normal), np.ones((H, W), bool), K, T)
+    for method in ("blocks", "skimage"):
+        full = tsdf.extract_mesh(plane, method=method)
+        cut = tsdf.extract_mesh(plane, method=method, max_edge_step=2.0)
+        assert len(full.faces) > 100
+        np.testing.assert_array_equal(cut.vertices, full.vertices)
+        np.testing.assert_array_equal(cut.faces, full.faces)
+
+
 def test_case_table_is_consistent():
     """Every triangle edge of a case crosses the sign change, every crossing edge is used, and
     every edge of the case's surface is shared by exactly two of its triangles (closed loops
