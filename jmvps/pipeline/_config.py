@@ -72,9 +72,9 @@ class PipelineConfig:
             errors accumulate along the capture) or ``"photometric"`` (each view's own absolute
             near-field cue, :func:`jmvps.depth.photometric_depth_scale` on the registered depth,
             as ``first_scale="photometric"`` does for the first view; diffuse reflection assumed;
-            18 LED calibrations per view, ~1-2 s on this CPU). Measured on the default capture
+            18 LED calibrations per view: 2-6 s at load 7-9 on this CPU). Measured on the default capture
             (``python evaluate/eval_run_views.py``): the default's per-view depth scale drifts to
-            2.6 % too small by view 33 while the absolute cue stays within 0.1-0.3 % of the truth;
+            2.6 % too small by view 33 while the absolute cue stays within 0.0-0.4 % of the truth;
             with both ``first_scale`` and ``later_scale`` photometric every view's scale is within
             0.2 % and the depth ARD falls 0.0137 -> 0.0045, yet the F-score falls 0.794 -> 0.536
             (after a similarity alignment 0.593 -> 0.693): the registration to the model then
