@@ -130,9 +130,21 @@ def _reconstruct(name, args, tag, *, sim_kw=None, config_kw=None, resume_from=No
                stages_median_s={k: v["median"] for k, v in t.items() if k != "total"},
                rotation_deg=r.get("pose", {}).get("rotation_deg"), translation_mm=r.get("pose", {}).get("translation_mm"),
                light_error_deg=r.get("lights", {}).get("direction_error_deg"), ard=r.get("depth", {}).get("ard_refined"))
+    row["registered"] = registered_views(out)
     print(f"  {name:>15s} {tag:<18s} F {_f(row['fscore'])}  Chamfer {_f(row['chamfer_mm'])} mm  "
           f"{row['fused']}/{row['views']} fused  {wall:.0f} s", flush=True)
     return row, out
+
+
+def registered_views(run_dir):
+    """Views of a run whose pose came from a registration (not the first view, not a lost view
+    fused at the odometry prediction, ``source == "odometry-only"``), from its ``poses.json``;
+    None when the file is missing. "fused" alone hides a tracker that lost every view."""
+    path = pathlib.Path(run_dir) / "poses.json"
+    if not path.is_file():
+        return None
+    views = json.loads(path.read_text())["views"].values()
+    return sum(1 for v in views if v.get("fused") and v.get("source") not in ("nominal", "odometry-only"))
 
 
 def _f(x, nd=3):
@@ -230,12 +242,16 @@ def write_results(args=None):
         by = {}
         for r in d["rows"]:
             by.setdefault(r["object"], {})[r["tag"]] = r
+        reg = lambda r: "-" if r.get("registered") is None else str(r["registered"])  # noqa: E731
         body = _table(["object", "material", "ours", "ours + IBA", "ours + MVR", "Chamfer ours + MVR (mm)", "views fused (ours / IBA)",
-                       "commit"],
+                       "views registered (ours / IBA)", "commit"],
                       [[o, t["ours"]["material"], _f(t.get("ours", {}).get("fscore")), _f(t.get("ours+IBA", {}).get("fscore")),
                         _f(t.get("ours+MVR", {}).get("fscore")), _f(t.get("ours+MVR", {}).get("chamfer_mm")),
                         f"{t['ours']['fused']} / {t.get('ours+IBA', {}).get('fused', '-')} of {t['ours']['views']}",
+                        f"{reg(t['ours'])} / {reg(t.get('ours+IBA', {}))} of {t['ours']['views'] - 1}",
                         t["ours"].get("commit", "?")] for o, t in by.items()])
+        body += ["", "Views registered: poses from a registration (the first view excluded); every other fused view was "
+                 "lost by the tracker and fused at the robot's odometry prediction (`lost_views=\"odometry\"`)."]
         lines += _section("Table 1 — F-score per object", d, body)
         body = _table(["object", "first view (s)", "median per view (s)", "mesh (s)", "whole run (s)", "slowest stage (median s)"],
                       [[o, _f(t["ours"]["first_view_s"], 1), _f(t["ours"]["per_view_median_s"], 2), _f(t["ours"]["mesh_s"], 1),
