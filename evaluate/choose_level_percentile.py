@@ -53,23 +53,11 @@ from jmvps.normals._data import TrainDataConfig, _draw_material, sample_observat
 from jmvps.normals._estimate import prepare_pixels
 from jmvps.normals._sparse import lower_quantile_np
 from jmvps.sim import SimConfig, make_object, simulate_views
-from jmvps.sim._shapes_extra import EXTRA_OBJECTS, make_extra_object
+from jmvps.sim._shapes_extra import EXTRA_OBJECTS, _rotation, make_extra_object
 
 KINDS = ("blob", "sculpture") + tuple(EXTRA_OBJECTS)
 FAMILIES = ("diffuse", "glossy", "metallic")
 SEED0 = 1_000_000
-
-
-def _random_rotation(rng):
-    q = rng.standard_normal(4)
-    w, x, y, z = q / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
 
 
 def validation_views(num_objects: int, seed: int = SEED0):
@@ -82,7 +70,7 @@ def validation_views(num_objects: int, seed: int = SEED0):
         mesh = make_object(kind, seed=shape_seed) if kind in ("blob", "sculpture") else make_extra_object(kind, seed=shape_seed)
         rng = np.random.default_rng([shape_seed, 7])
         T = np.eye(4)
-        T[:3, :3] = _random_rotation(rng)
+        T[:3, :3] = _rotation(rng)  # the extra shapes' own random rotation
         mesh = mesh.copy()
         mesh.apply_transform(T)
         for f, fam in enumerate(FAMILIES):

@@ -374,7 +374,7 @@ def _light_model(params: StepParams, state: StepState, set_scale, e_logmean, int
 def first_view_photometric_scale(images, lights, mask):
     """The first view's depth-scale correction (:func:`jmvps.depth.photometric_depth_scale` on
     ``lights.depth``; 1 when its fit has no interior minimum). Shared by both engines."""
-    ps = depth_mod.photometric_depth_scale(images, lights, mask & (lights.depth > 0))
+    ps = depth_mod.photometric_depth_scale(images, lights, mask)  # (it keeps the pixels with depth > 0)
     return jnp.where(ps.valid, ps.scale, 1.0).astype(jnp.float32)
 
 
@@ -432,7 +432,7 @@ def _absolute_log_scale(images, lights, mask, *, max_log: float = 0.1):
     """``(log s, ok)`` of :func:`jmvps.depth.photometric_depth_scale` on ``lights.depth`` (the
     ``later_scale="photometric"`` correction); not ok without an interior minimum or beyond
     ``max_log``. Shared by both engines."""
-    ps = depth_mod.photometric_depth_scale(images, lights, mask & (lights.depth > 0))
+    ps = depth_mod.photometric_depth_scale(images, lights, mask)
     log_s = jnp.log(jnp.where(ps.valid & (ps.scale > 0), ps.scale, 1.0))
     good = ps.valid & jnp.isfinite(log_s) & (jnp.abs(log_s) <= max_log)
     return jnp.where(good, log_s, 0.0).astype(jnp.float32), good
