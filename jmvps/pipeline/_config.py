@@ -81,6 +81,28 @@ class PipelineConfig:
             places the cameras ~0.7 % too far back, a bias of the fused model (the refined depth
             0-3 px inside the silhouette lies 0.5-1.3 mm in front of the true surface; fusing
             without those pixels, hard or with a soft weight, made it worse). Hence not the default.
+        light_depth_scale: near model with calibrated intensities only: put the depth the light
+            vectors are computed from at its absolute scale before every normals pass
+            (:func:`jmvps.pipeline._light_scale.light_depth_scale`: the scale at which the images
+            fit a Lambertian surface best with the pooled LED intensities held fixed; 18
+            least-squares fits, ~20x cheaper than :func:`jmvps.depth.photometric_depth_scale`),
+            ``"lights"``, and with ``"depth"`` also rescale each pass's refined depth by it (so the
+            fused depth and the next pass's lights carry the absolute scale). ``"off"`` (default):
+            the light depth is the model rendered at the predicted pose, then the previous pass's
+            refined depth, whose scale comes from aligning the prior to the model at the predicted
+            pose (measured on the demo capture: 2-6.5 % off, view 1 of seed 0: 6.5 %). The normals
+            depend on that scale: on the demo sculpture (views 1, 6, 12 of seed 2, least-squares
+            normals with the true intensities) the light depth 3 % too near raises the mean normal
+            error from 0.67-0.74 deg (true depth) to 1.20-1.45 deg. Measured, default capture,
+            Table-1 protocol (incremental + global drift correction), simulator seeds 0 / 1 / 2:
+            ``"off"`` F 0.794 / 0.668 / 0.169 (ARD 0.0137 on seed 0); ``"lights"`` F 0.387 / 0.251 /
+            0.376 (ARD 0.017-0.020); ``"depth"`` F 0.329 / 0.307 / **0.979** (ARD 0.0044 / 0.0036
+            / 0.0064, mean rotation error 1.26 / 1.41 / 0.70 deg). The ``"depth"`` views fused at
+            the *true* poses give F 0.976 (seed 0; the default's views 0.483): the per-view depth is
+            then good enough for F > 0.95 and the registration decides (seeds 0 and 1: frame-to-model
+            ICP drifts ~0.3-0.5 deg per stop in one direction). Not the default until the tracking
+            holds on every seed. Cost per view: two scale searches per pass, 50-190 ms each at
+            stride 2 under load.
         normals_method: estimator of :func:`jmvps.normals.estimate_normals` (``"sparse"``,
             ``"cnnps"`` or ``"least_squares"``).
         num_samples: MC-dropout samples S.
@@ -180,6 +202,7 @@ class PipelineConfig:
     calibration_stride: int = 2
     photometric_scale: bool = True
     later_scale: Literal["albedo", "photometric"] = "albedo"
+    light_depth_scale: Literal["off", "lights", "depth"] = "off"
     normals_method: str = "sparse"
     num_samples: int = 10
     depth_prior: Literal["depthnet", "model"] = "depthnet"
@@ -204,6 +227,12 @@ class PipelineConfig:
     def __post_init__(self):
         if self.lost_views not in ("skip", "odometry"):
             raise ValueError(f"PipelineConfig.lost_views must be 'skip' or 'odometry', got {self.lost_views!r}")
+        if self.light_depth_scale not in ("off", "lights", "depth"):
+            raise ValueError(f"PipelineConfig.light_depth_scale must be 'off', 'lights' or 'depth', got {self.light_depth_scale!r}")
+        if self.light_depth_scale != "off" and (self.light_model != "near" or not self.calibrate_intensities):
+            raise ValueError("PipelineConfig.light_depth_scale needs light_model='near' and calibrate_intensities=True "
+                             f"(the scale is read off the calibrated LED intensities), got light_model={self.light_model!r}, "
+                             f"calibrate_intensities={self.calibrate_intensities}")
         if self.later_scale not in ("albedo", "photometric"):
             raise ValueError(f"PipelineConfig.later_scale must be 'albedo' or 'photometric', got {self.later_scale!r}")
         if self.first_scale not in ("standoff", "photometric"):

@@ -52,6 +52,7 @@ from ._compiles import CompileCounter
 from ._config import PipelineConfig
 from ._models import Models
 from . import _step
+from ._light_scale import light_depth_scale_jit
 
 __all__ = ["ViewResult", "Session", "InvalidViewError"]
 
@@ -323,6 +324,10 @@ class Session:
         for it in range(max(1, cfg.light_iterations) + (1 if first else 0)):
             t0 = time.perf_counter()
             light_model, centre, log_e = self._light_model(dirs, ints, depth_for_lights, mask, images)
+            near = isinstance(light_model, normals_mod.NearLights)
+            if cfg.light_depth_scale != "off" and near:  # the light vectors at the absolute depth
+                k_l, _ = light_depth_scale_jit(jnp.asarray(images, jnp.float32), light_model, jnp.asarray(mask))
+                light_model = light_model._replace(depth=(k_l * light_model.depth).astype(jnp.float32))
             if cfg.drop_edge_islands and islands is None:
                 islands = self._edge_islands(images, mask, light_model)
             kw = dict(method=cfg.normals_method, K=self.K)
@@ -344,6 +349,10 @@ class Session:
                 # Eq. 3 with a small prior weight keeps the shape of the normals but not exactly the
                 # prior's scale: put the object's centre back at the stand-off
                 refined = self._standoff_scale(refined, np.asarray(normals), mask) * refined
+            if cfg.light_depth_scale == "depth" and near and cfg.refine_mode != "prior_only":
+                k_d, _ = light_depth_scale_jit(jnp.asarray(images, jnp.float32),
+                                               light_model._replace(depth=jnp.asarray(refined, jnp.float32)), jnp.asarray(mask))
+                refined = (np.float32(k_d) * refined).astype(np.float32)
             timings["refine"] += time.perf_counter() - t0
             depth_for_lights = refined
         if (first and cfg.first_scale == "photometric" and cfg.refine_mode != "prior_only" and self.led_positions is not None

@@ -43,6 +43,7 @@ from .. import depth as depth_mod
 from .. import lights as lights_mod
 from .. import normals as normals_mod
 from .. import refine, register, tsdf
+from ._light_scale import light_depth_scale
 from ..depth._order import _masked_median
 from ..geometry import backproject, check_intrinsics
 from ..normals._least_squares import solve_sym3
@@ -523,6 +524,9 @@ def _step_jit(params: StepParams, state: StepState, view: StepView):
     def one_pass(i, carry):
         depth_l, prior, _, _, _, e_logmean, _ = carry
         lights, log_e, e_logmean = _light_model(params, state, first & (i == 0), e_logmean, ints, depth_l, mask, images)
+        if cfg.light_depth_scale != "off":  # the light vectors at the absolute depth (pooled intensities fixed)
+            k_l, _ = light_depth_scale(images, lights, mask)
+            lights = lights._replace(depth=(k_l * lights.depth).astype(jnp.float32))
         normals, conf = normals_mod.estimate_normals(
             images, lights, mask, key=key, method=cfg.normals_method, K=K, num_samples=cfg.num_samples, net=net)
         # the scale from the model where it overlaps (later stops), else (the first stop: no
@@ -537,6 +541,9 @@ def _step_jit(params: StepParams, state: StepState, view: StepView):
             dist = jnp.linalg.norm(c)
             s = jnp.where(jnp.isfinite(dist) & (dist > 0), cfg.standoff / dist, 1.0)
             refined = jnp.where(first, s * refined, refined)
+        if cfg.light_depth_scale == "depth" and cfg.refine_mode != "prior_only":
+            k_d, _ = light_depth_scale(images, lights._replace(depth=refined), mask)
+            refined = (k_d * refined).astype(jnp.float32)
         return refined, prior, normals, conf, log_e, e_logmean, lights.intensities
 
     H, W = st.image_size
