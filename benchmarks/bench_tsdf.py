@@ -8,7 +8,11 @@ into a 512^3-equivalent volume over the first view's bounds (what the pipeline d
 - ``ours``: the library defaults (plain Curless & Levoy, every pixel activates blocks);
 - ``ours_normals``: the pipeline's volume (``fuse_normals=True``, the ground-truth normals fused
   too; ``jmvps.pipeline`` integrates and renders every view with it);
-- ``ours_eval``: the settings of ``evaluate/eval_tsdf.py`` (depth slope, 2-voxel behind band).
+- ``ours_eval``: the depth slope and the 2-voxel behind band, without ``min_distance``;
+- ``ours_min_distance``: the library defaults plus the ``min_distance`` channel
+  (``track_min_distance=True``, what the sheet filter of ``extract_mesh`` needs);
+- ``ours_sheet``: the settings of ``evaluate/eval_tsdf.py`` (depth slope, 2-voxel behind band,
+  ``min_distance``).
 
 The methods run in alternating phases (all frames of one, then all frames of the next, several
 rounds), not frame by frame: their thread pools otherwise stall each other. Per frame: wall time
@@ -42,6 +46,8 @@ VARIANTS = {
     "ours": {},
     "ours_normals": {"fuse_normals": True},
     "ours_eval": {"depth_slope": True, "behind_voxels": 2.0},
+    "ours_min_distance": {"track_min_distance": True},
+    "ours_sheet": {"depth_slope": True, "behind_voxels": 2.0, "track_min_distance": True},
 }
 
 

@@ -30,6 +30,16 @@ teapot 0.9983 -> 0.9972, CD 0.097 -> 0.074; spot 0.9998 -> 0.9992, CD 0.068 -> 0
 0.9990 -> 0.9951, CD 0.078 -> 0.082 (real surface cells with larger steps, near thin parts and
 grazing views, are lost too), so it stays off.
 
+Sheet filter (on by default, ``--no-min-distance`` turns it off): the volume also tracks each
+voxel's smallest ``|sdf|`` (``TsdfConfig.track_min_distance``) and ``extract_mesh`` meshes only
+crossings some view saw within ``--max-seen-voxels`` (library default 0.75 voxel) of its surface,
+which leaves out that band-edge step and keeps real cells with large steps. Measured (500k
+samples, against the filter off): beetle F 0.9901 -> 0.9909, CD 0.141 -> 0.096 mm; bunny 0.9996
+-> 0.9995, 0.092 -> 0.073; teapot 0.9983 -> 0.9982, 0.097 -> 0.073; spot 0.9998 -> 0.9998, 0.068
+-> 0.068; suzanne 0.9990 -> 0.9988, 0.078 -> 0.078 (``results/eval_tsdf.json``).
+``--seen-inside-voxels 0.05`` (off by default) also fills the beetle's remaining holes (CD 0.085
+mm, F 0.997) but moves the other surfaces out (spot CD 0.073, bunny / teapot 0.076, suzanne 0.080).
+
 Usage:
     python evaluate/eval_tsdf.py [--meshes DIR] [--resolution 512] [--samples 2000000]
 
@@ -109,14 +119,23 @@ def main():
     parser.add_argument("--max-edge-step", type=float, default=None,
                         help="extract_mesh max_edge_step (voxels): cells with a larger TSDF step along a crossed edge "
                              "are not meshed (the step at the edge of a two-sided sheet's band); default: off")
-    parser.add_argument("--plain", action="store_true", help="library defaults: no depth slope, full behind band")
+    parser.add_argument("--no-min-distance", dest="min_distance", action="store_false",
+                        help="do not track min_distance (TsdfConfig.track_min_distance), so no sheet filter")
+    parser.add_argument("--max-seen-voxels", type=float, default=None,
+                        help="extract_mesh max_seen_voxels: cells with a crossed edge whose two voxels no view saw "
+                             "within this many voxels of its surface are not meshed; default: the library's (0.75)")
+    parser.add_argument("--seen-inside-voxels", type=float, default=0.0,
+                        help="extract_mesh seen_inside_voxels: mesh min(tsdf, min_distance - this) (off: 0)")
+    parser.add_argument("--plain", action="store_true",
+                        help="library defaults: no depth slope, full behind band, no min_distance")
     parser.add_argument("--only", default=None, help="comma-separated mesh names to evaluate")
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "eval_tsdf.json"))
     args = parser.parse_args()
 
     config = sim.SimConfig(led_ids=sim.select_leds(1), shadows=False)
     results = {"settings": vars(args) | {"sim": config.to_dict()}, "meshes": {}}
-    fusion = {} if args.plain else {"depth_slope": args.depth_slope, "behind_voxels": args.behind_voxels}
+    fusion = {} if args.plain else {"depth_slope": args.depth_slope, "behind_voxels": args.behind_voxels,
+                                    "track_min_distance": args.min_distance}
     if args.front_weight != 1.0:
         fusion["front_weight"] = args.front_weight
     results["settings"]["fusion"] = fusion
@@ -145,7 +164,8 @@ def main():
             times.append(time.perf_counter() - t0)
         t0, c0 = time.perf_counter(), time.process_time()
         ours = tsdf.extract_mesh(state, method="blocks", weight_threshold=args.weight_threshold,
-                                 max_edge_step=args.max_edge_step)
+                                 max_edge_step=args.max_edge_step, max_seen_voxels=args.max_seen_voxels,
+                                 seen_inside_voxels=args.seen_inside_voxels)
         t_mesh, c_mesh = time.perf_counter() - t0, time.process_time() - c0
         visibility = dict(depths=depths, masks=masks, K=K, T_world_cams=poses, tolerance=0.5e-3)
         row = {

@@ -309,7 +309,7 @@ def _update_channels(cfg, old, fe, z, uf, vf, mu, has_weight, frame_weight):
 
     Args:
         old: the ``F`` voxel channels before the update (tsdf, weight, then attr_weight and the
-            attributes when fused), each ``(CH, V)``.
+            attributes when fused, then min_distance when tracked), each ``(CH, V)``.
         fe: the ``P`` image features at each voxel's nearest pixel, each ``(CH, V)``: depth
             (0 = none), then the per-pixel weight when ``has_weight``, then the depth slope
             (``dD/du, dD/dv, c``) when ``cfg.depth_slope``, then the attributes.
@@ -352,6 +352,8 @@ def _update_channels(cfg, old, fe, z, uf, vf, mu, has_weight, frame_weight):
         for a in range(cfg.num_attributes):
             o = old[3 + a]
             out.append(o + frac * (fe[first + a] - o))
+    if cfg.track_min_distance:
+        out.append(jnp.where(upd, jnp.minimum(old[-1], jnp.abs(val)), old[-1]))
     return out
 
 

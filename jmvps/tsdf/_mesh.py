@@ -4,7 +4,9 @@ Only blocks whose cube (the block's voxels plus one layer from its +x/+y/+z neig
 a sign change between observed voxels are meshed, and only cells whose 8 corners are all
 observed (weight > threshold): unobserved space never produces the spurious surface it would
 between the last observed ``-1`` voxels and the empty ``+1`` ones. Every cell of the volume
-belongs to exactly one block's cube, so it is meshed once.
+belongs to exactly one block's cube, so it is meshed once. A volume that tracks ``min_distance``
+(``TsdfConfig.track_min_distance``) also leaves out crossings no view saw near its surface (the
+second surface of a sheet seen from both sides; ``extract_mesh``'s ``max_seen_voxels``).
 
 Two marching cubes (Lorensen & Cline 1987) back ends give the same vertices: the default
 ``"blocks"`` (``_mc.marching_cubes_blocks``: vectorised numpy over all cubes at once, one vertex
@@ -26,7 +28,12 @@ from skimage.measure import marching_cubes
 from ._mc import marching_cubes_blocks
 from ._volume import TsdfVolume
 
-__all__ = ["extract_mesh", "export_ply"]
+__all__ = ["extract_mesh", "export_ply", "DEFAULT_MAX_SEEN_VOXELS"]
+
+# extract_mesh's max_seen_voxels for volumes that track min_distance: midway between a real
+# crossing's nearer edge end (<= 0.5 voxel from the surface) and a band-edge step's (>= 1 voxel
+# from the sheet, with a 2-voxel behind band); measured in extract_mesh's docstring.
+DEFAULT_MAX_SEEN_VOXELS = 0.75
 
 
 def _host_rows(x, n, bucket):
@@ -39,19 +46,23 @@ def _host_rows(x, n, bucket):
     return np.asarray(x)[:n] if on_cpu else np.asarray(x[:bucket])[:n]
 
 
-def _assemble_cubes(state: TsdfVolume):
+def _assemble_cubes(state: TsdfVolume, with_min_distance: bool = False):
     """Host copies of every allocated block's cube: ``(n, B+1, B+1, B+1)`` TSDF and weight (the
     block's voxels plus the first layer of its +x/+y/+z neighbours; weight 0 where a neighbour is
-    unallocated) and ``(n, 3)`` block coordinates."""
+    unallocated), the same cube of ``min_distance`` (1 where unallocated) or None, and ``(n, 3)``
+    block coordinates."""
     cfg = state.config
     B, G = cfg.block_size, cfg.grid_blocks
     n = int(state.num_blocks)
     bucket = min(cfg.capacity, 1 << int(np.ceil(np.log2(max(n, 1)))))  # few distinct slice shapes
-    vox = _host_rows(state.voxels, n, bucket)[:, :2].reshape(n, 2, B, B, B)
+    channels = [0, 1] + ([cfg.min_distance_channel] if with_min_distance else [])
+    fill = np.array([1.0, 0.0, 1.0][:len(channels)], np.float32)
+    pool = _host_rows(state.voxels, n, bucket)
+    vox = (pool[:, :2] if len(channels) == 2 else pool[:, channels]).reshape(n, len(channels), B, B, B)
     coords = _host_rows(state.block_coords, n, bucket).astype(np.int64)
     index = np.asarray(state.block_index)
-    cube = np.zeros((2, n, B + 1, B + 1, B + 1), np.float32)
-    cube[0] = 1.0
+    cube = np.empty((len(channels), n, B + 1, B + 1, B + 1), np.float32)
+    cube[:] = fill[:, None, None, None, None]
     cube[:, :, :B, :B, :B] = np.moveaxis(vox, 1, 0)
     for off in [(1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 0), (1, 0, 1), (0, 1, 1), (1, 1, 1)]:
         nb = coords + np.array(off)
@@ -63,10 +74,9 @@ def _assemble_cubes(state: TsdfVolume):
         sel = tuple(slice(0, 1) if o else slice(0, B) for o in off)
         dst = tuple(slice(B, B + 1) if o else slice(0, B) for o in off)
         part = vox[(slice(None), slice(None)) + sel][np.maximum(slot, 0)]
-        fill = np.array([1.0, 0.0], np.float32)[None, :, None, None, None]
-        part = np.where(have[:, None, None, None, None], part, fill)
+        part = np.where(have[:, None, None, None, None], part, fill[None, :, None, None, None])
         cube[(slice(None), slice(None)) + dst] = np.moveaxis(part, 1, 0)
-    return cube[0], cube[1], coords
+    return cube[0], cube[1], (cube[2] if with_min_distance else None), coords
 
 
 @jax.jit
@@ -104,16 +114,17 @@ def _vertex_normals(vertices, faces):
     return np.where(length > 0, nrm / np.where(length > 0, length, 1.0), np.array([0.0, 0.0, 1.0]))
 
 
-def _cell_max_step(tsdf):
-    """``(n, B, B, B)``: per cell, the largest TSDF difference along those of its 12 edges whose
-    ends differ in sign (0 for a cell the surface does not cross), from ``(n, B+1, B+1, B+1)``
-    tiles."""
+def _cell_max_over_crossed_edges(tsdf, edge_value):
+    """``(n, B, B, B)``: per cell, the largest ``edge_value(lo, hi)`` (the values at an edge's two
+    ends, broadcast arrays) over those of its 12 edges whose TSDF ends differ in sign (0 for a
+    cell the surface does not cross), from ``(n, B+1, B+1, B+1)`` tiles."""
     neg = tsdf < 0
     out = None
     for axis in (1, 2, 3):
         lo, hi = [slice(None)] * 4, [slice(None)] * 4
         lo[axis], hi[axis] = slice(0, -1), slice(1, None)
-        step = np.where(neg[tuple(lo)] != neg[tuple(hi)], np.abs(tsdf[tuple(hi)] - tsdf[tuple(lo)]), 0.0)
+        lo, hi = tuple(lo), tuple(hi)
+        step = np.where(neg[lo] != neg[hi], edge_value(lo, hi), 0.0)
         for other in (1, 2, 3):  # the cell's 4 edges along `axis`: the max over the other two axes
             if other != axis:
                 lo, hi = [slice(None)] * 4, [slice(None)] * 4
@@ -121,6 +132,17 @@ def _cell_max_step(tsdf):
                 step = np.maximum(step[tuple(lo)], step[tuple(hi)])
         out = step if out is None else np.maximum(out, step)
     return out
+
+
+def _cell_max_step(tsdf):
+    """``(n, B, B, B)``: per cell, the largest TSDF difference along its crossed edges."""
+    return _cell_max_over_crossed_edges(tsdf, lambda lo, hi: np.abs(tsdf[hi] - tsdf[lo]))
+
+
+def _cell_max_seen(tsdf, min_distance):
+    """``(n, B, B, B)``: per cell, over its crossed edges, the largest of the edges' smaller
+    ``min_distance`` of their two ends (how close a view saw a surface near each crossing)."""
+    return _cell_max_over_crossed_edges(tsdf, lambda lo, hi: np.minimum(min_distance[lo], min_distance[hi]))
 
 
 def _skimage_cubes(tsdf, observed, coords, B, R, cell_valid=None):
@@ -167,7 +189,8 @@ def _skimage_cubes(tsdf, observed, coords, B, R, cell_valid=None):
 
 
 def extract_mesh(state: TsdfVolume, *, weight_threshold: float = 0.0, method: str = "skimage",
-                 max_edge_step: Optional[float] = None) -> trimesh.Trimesh:
+                 max_edge_step: Optional[float] = None, max_seen_voxels: Optional[float] = None,
+                 seen_inside_voxels: float = 0.0) -> trimesh.Trimesh:
     """Extracts the zero level set as a triangle mesh.
 
     Args:
@@ -199,6 +222,36 @@ def extract_mesh(state: TsdfVolume, *, weight_threshold: float = 0.0, method: st
             stretch by 1/cos of the viewing angle. Measured with 2 voxels on the 36-view GT
             captures (``evaluate/eval_tsdf.py --max-edge-step 2``): beetle Chamfer 0.141 ->
             0.108 mm, F 0.990 -> 0.992, but suzanne F 0.999 -> 0.995; adds up to ~1 s CPU (bunny).
+        max_seen_voxels: with a volume that tracks ``min_distance`` (``TsdfConfig(
+            track_min_distance=True)``), a cell is meshed only if, along each of its crossed edges,
+            one of the two voxels was seen by some view within this many voxels of its observed
+            surface. A real crossing always has such an end (the nearer one is at most half an
+            edge, 0.5 voxel, from the surface the views saw); the band-edge step of a sheet seen
+            from both sides lies ``behind_voxels`` behind the sheet for the other side's views and
+            as far in front of it for this side's, so both of its ends are >= 1 voxel from any
+            observed surface (with ``behind_voxels`` >= 2). None (default): ``0.75`` voxel
+            (``DEFAULT_MAX_SEEN_VOXELS``) when the volume tracks ``min_distance``, else no limit;
+            ``inf`` turns it off; a finite value on a volume without the channel is an error.
+            Unlike ``max_edge_step`` it keeps real cells with large steps. Measured on the 36-view GT
+            captures (``evaluate/eval_tsdf.py``, 2-voxel behind band, depth slope, 500k samples),
+            off -> 1.0 -> 0.75 voxel: beetle Chamfer 0.141 -> 0.101 -> 0.096 mm (F 0.990 ->
+            0.991 -> 0.991), bunny 0.092 -> 0.074 -> 0.073 (F 0.9996 -> 0.9996 -> 0.9995),
+            teapot 0.097 -> 0.073 -> 0.073 (0.9983 -> 0.9984 -> 0.9982), spot 0.068 (0.9998 ->
+            0.9997 -> 0.9998), suzanne 0.078 (0.9990 -> 0.9989 -> 0.9988); extraction 0.1-0.5 s
+            CPU faster (fewer cells). With the plain fusion (projective distances, the full
+            band behind the surface) at 0.75 voxel, bunny F 0.970 -> 0.996, CD 0.110 -> 0.085 mm. What is left of the beetle's error is the sheet's holes where
+            its two sides' views balance (or a sub-voxel-thin plate): there the TSDF plateau has
+            no zero crossing at all, and the band-edge one that covered it is left out.
+        seen_inside_voxels: with a volume that tracks ``min_distance``, > 0 meshes the field
+            ``min(tsdf, min_distance - seen_inside_voxels)`` (in voxels) instead of the TSDF: a
+            voxel some view saw within that distance of its surface counts as inside, so where
+            a sheet's two sides balance and views passing it bias the TSDF plateau above 0 (the
+            beetle's holes: +0.1 to +1 voxel there, min_distance ~0.01) the sheet is meshed as a
+            slab of about that half-thickness; elsewhere the surface moves out by up to that
+            much. 0 (default): off. Measured with 0.05 on top of the 0.75-voxel filter (same
+            captures): beetle Chamfer 0.096 -> 0.085 mm, F 0.991 -> 0.997, but spot 0.068 ->
+            0.073, bunny 0.073 -> 0.076, teapot 0.073 -> 0.076, suzanne 0.078 -> 0.080 (the shift,
+            and grazing views whose normal-scaled distance is ~0 far along their rays), so off.
 
     Returns:
         A ``trimesh.Trimesh`` with vertices in world metres, faces oriented outwards (towards
@@ -213,9 +266,17 @@ def extract_mesh(state: TsdfVolume, *, weight_threshold: float = 0.0, method: st
     cfg = state.config
     B, G = cfg.block_size, cfg.grid_blocks
     empty = trimesh.Trimesh(vertices=np.zeros((0, 3)), faces=np.zeros((0, 3), np.int64), process=False)
+    if max_seen_voxels is None:
+        max_seen_voxels = DEFAULT_MAX_SEEN_VOXELS if cfg.track_min_distance else np.inf
+    seen_limit = float(max_seen_voxels) < cfg.truncation_voxels
+    seen_inside = float(seen_inside_voxels) > 0
+    if (seen_limit or seen_inside) and not cfg.track_min_distance:
+        raise ValueError("max_seen_voxels and seen_inside_voxels need a volume with TsdfConfig(track_min_distance=True)")
     if int(state.num_blocks) == 0:
         return empty
-    tsdf, weight, coords = _assemble_cubes(state)
+    tsdf, weight, min_distance, coords = _assemble_cubes(state, seen_limit or seen_inside)
+    if seen_inside:
+        tsdf = np.minimum(tsdf, min_distance - np.float32(float(seen_inside_voxels) / cfg.truncation_voxels))
     observed = weight > weight_threshold
     neg = tsdf < 0
     keep = np.any(observed & neg, axis=(1, 2, 3)) & np.any(observed & ~neg, axis=(1, 2, 3))
@@ -225,6 +286,9 @@ def extract_mesh(state: TsdfVolume, *, weight_threshold: float = 0.0, method: st
     cell_valid = None
     if max_edge_step is not None:
         cell_valid = _cell_max_step(tsdf) <= float(max_edge_step) / cfg.truncation_voxels
+    if seen_limit:
+        seen = _cell_max_seen(tsdf, min_distance[keep]) <= float(max_seen_voxels) / cfg.truncation_voxels
+        cell_valid = seen if cell_valid is None else cell_valid & seen
     if method == "skimage":
         try:
             grid, faces, normals = _skimage_cubes(tsdf, observed, coords, B, cfg.resolution + 2, cell_valid)

@@ -91,6 +91,16 @@ class TsdfConfig:
             cosine (between the normal and the viewing ray) are ignored; 0 keeps all.
         fuse_normals: also fuse a per-voxel unit normal (world frame).
         colour_channels: channels of a fused per-voxel colour / albedo (0 = none).
+        track_min_distance: also keep, per voxel, the smallest ``|sdf| / mu`` of any sample that
+            updated it (``TsdfVolume.min_distance``; 1 = none closer than the truncation): how
+            close some view saw a surface. ``extract_mesh`` then meshes only zero crossings that
+            some view saw within ``max_seen_voxels`` (see there): on a sheet seen from both
+            sides the two sides' behind bands overlap and their edge, ``behind_voxels`` off the
+            sheet, steps through 0 where no view saw a surface. One more channel in the pool
+            (+50 % pool memory without attributes). Off by default: measured (``bench_tsdf.py``,
+            bunny, 512^3, 3 alternating rounds, load 6-8) 14.0 -> 18.4 ms CPU per frame for the
+            defaults (0.84 -> 1.11 of Open3D's VoxelBlockGrid), 32.9 -> 35.7 ms with the depth
+            slope and the 2-voxel behind band; peak RSS 1445 MB (defaults: 1303 MB).
     """
 
     resolution: int = 512
@@ -108,6 +118,7 @@ class TsdfConfig:
     min_cos: float = 0.0
     fuse_normals: bool = False
     colour_channels: int = 0
+    track_min_distance: bool = False
 
     def __post_init__(self):
         if self.resolution <= 0 or self.block_size <= 0 or self.resolution % self.block_size:
@@ -172,8 +183,13 @@ class TsdfConfig:
 
     @property
     def num_channels(self) -> int:
-        """Channels of the voxel pool: tsdf, weight (+ attr_weight and the attributes)."""
-        return 2 + (1 + self.num_attributes if self.num_attributes else 0)
+        """Channels of the voxel pool: tsdf, weight (+ attr_weight and the attributes) (+ min_distance)."""
+        return 2 + (1 + self.num_attributes if self.num_attributes else 0) + self.track_min_distance
+
+    @property
+    def min_distance_channel(self) -> Optional[int]:
+        """Index of the ``min_distance`` channel (the last one), or None when not tracked."""
+        return self.num_channels - 1 if self.track_min_distance else None
 
 
 @struct.dataclass
@@ -183,7 +199,8 @@ class TsdfVolume:
     All per-voxel data sit in one pool ``voxels`` of shape ``(C, F, B**3)`` (C blocks, F channels),
     so that one gather and one scatter per chunk of blocks move everything. Channels, in order:
     ``tsdf`` (normalised to ``[-1, 1]``), ``weight`` (in ``[0, max_weight]``), then when attributes
-    are fused ``attr_weight``, ``normal`` (3, world frame) and ``colour`` (K); see the properties.
+    are fused ``attr_weight``, ``normal`` (3, world frame) and ``colour`` (K), then with
+    ``track_min_distance`` ``min_distance`` (in ``[0, 1]``); see the properties.
 
     Attributes:
         origin: ``(3,)`` float32 world position of the volume's lower corner, metres.
@@ -240,6 +257,13 @@ class TsdfVolume:
         return jnp.moveaxis(self.voxels[:, start:start + self.config.colour_channels], 1, -1)
 
     @property
+    def min_distance(self) -> Optional[jax.Array]:
+        """``(C, B**3)`` smallest ``|sdf| / mu`` any sample gave the voxel (1 = none inside the
+        band), or None when the config does not track it."""
+        k = self.config.min_distance_channel
+        return None if k is None else self.voxels[:, k]
+
+    @property
     def truncation(self) -> jax.Array:
         """Truncation distance ``mu`` in metres."""
         return self.config.truncation_voxels * self.voxel_size
@@ -276,6 +300,8 @@ def init(bounds, resolution: int = 512, *, config: Optional[TsdfConfig] = None, 
     origin = centre - 0.5 * side
     C, V, F = config.capacity, config.voxels_per_block, config.num_channels
     voxels = jnp.zeros((C, F, V), jnp.float32).at[:, 0].set(1.0)
+    if config.track_min_distance:
+        voxels = voxels.at[:, config.min_distance_channel].set(1.0)
     return TsdfVolume(
         origin=jnp.asarray(origin, jnp.float32),
         voxel_size=jnp.asarray(side / config.resolution, jnp.float32),

@@ -35,10 +35,11 @@ def _wavy_depth(K, H, W, T_world_cam, seed=0, invalid_fraction=0.15):
     return depth, mask
 
 
-def _dense_reference(state, frames, active_per_frame):
+def _dense_reference(state, frames, active_per_frame, with_min_distance=False):
     """Plain Curless & Levoy over every voxel of the dense grid (float64), restricted per frame to
     the voxels of that frame's active blocks; returns dense (R,R,R) tsdf, weight, and a mask of
-    voxels whose outcome float32 may decide differently (pixel-rounding or truncation ties)."""
+    voxels whose outcome float32 may decide differently (pixel-rounding or truncation ties), and
+    with ``with_min_distance`` also the smallest |sdf| / mu of the samples (1 where none)."""
     cfg = state.config
     R, B = cfg.resolution, cfg.block_size
     vs = float(state.voxel_size)
@@ -49,6 +50,7 @@ def _dense_reference(state, frames, active_per_frame):
     block_id = ((g[:, 0] // B) * cfg.grid_blocks + g[:, 1] // B) * cfg.grid_blocks + g[:, 2] // B
     V = np.ones(len(g))
     Wt = np.zeros(len(g))
+    M = np.ones(len(g))
     tie = np.zeros(len(g), bool)
     for (depth, mask, K, T, w), active in zip(frames, active_per_frame):
         K = np.asarray(K, np.float64)
@@ -74,17 +76,25 @@ def _dense_reference(state, frames, active_per_frame):
         total = Wt + wi
         V = np.where(ok, (Wt * V + wi * val) / np.where(ok, total, 1.0), V)
         Wt = np.where(ok, np.minimum(total, cfg.max_weight), Wt)
-    return V.reshape(R, R, R), Wt.reshape(R, R, R), tie.reshape(R, R, R)
+        M = np.where(ok, np.minimum(M, np.abs(val)), M)
+    out = V.reshape(R, R, R), Wt.reshape(R, R, R), tie.reshape(R, R, R)
+    return out + (M.reshape(R, R, R),) if with_min_distance else out
 
 
-def _to_dense(state):
-    """Dense (R,R,R) tsdf and weight of a sparse volume (unallocated: tsdf 1, weight 0)."""
+def _to_dense(state, channel=None):
+    """Dense (R,R,R) tsdf and weight of a sparse volume (unallocated: tsdf 1, weight 0), or of
+    one pool channel (unallocated: 1)."""
     cfg = state.config
     R, B, G = cfg.resolution, cfg.block_size, cfg.grid_blocks
-    V = np.ones((R, R, R))
-    Wt = np.zeros((R, R, R))
     n = int(state.num_blocks)
     coords = np.asarray(state.block_coords)[:n]
+    if channel is not None:
+        X = np.ones((R, R, R))
+        for (bx, by, bz), xb in zip(coords, np.asarray(state.voxels)[:n, channel].reshape(n, B, B, B)):
+            X[bx * B:(bx + 1) * B, by * B:(by + 1) * B, bz * B:(bz + 1) * B] = xb
+        return X
+    V = np.ones((R, R, R))
+    Wt = np.zeros((R, R, R))
     t = np.asarray(state.tsdf)[:n].reshape(n, B, B, B)
     w = np.asarray(state.weight)[:n].reshape(n, B, B, B)
     for (bx, by, bz), tb, wb in zip(coords, t, w):
@@ -132,6 +142,37 @@ def test_sparse_equals_dense_reference_on_random_depths(asym_camera, chunk_block
     np.testing.assert_allclose(Wt[~tie], W_ref[~tie], rtol=1e-5, atol=1e-6)
     observed = (W_ref > 0) & ~tie
     np.testing.assert_allclose(V[observed], V_ref[observed], rtol=1e-4, atol=2e-5)
+
+
+def test_min_distance_equals_the_dense_reference_and_changes_nothing_else(asym_camera):
+    """track_min_distance keeps the smallest |sdf| / mu of each voxel's samples (the plain
+    reference's), and leaves the TSDF, the weights and the fused attributes bit-identical."""
+    states = {flag: _volume(32, chunk_blocks=5, track_min_distance=flag, fuse_normals=True) for flag in (False, True)}
+    frames, actives = [], []
+    for k, angle in enumerate([0.0, 0.35, 0.7]):
+        K, H, W, T = _camera(asym_camera, angle)
+        depth, mask = _wavy_depth(K, H, W, T, seed=k)
+        normals = np.broadcast_to(np.array([0.0, 0.6, -0.8], np.float32), (H, W, 3))
+        actives.append(_active_set(states[True], depth, mask, K, T)[0])
+        frames.append((depth, mask, K, T, 1.0))
+        states = {f: tsdf.integrate(s, depth, mask, K, T, normals=normals) for f, s in states.items()}
+    plain, tracked = states[False], states[True]
+    assert plain.min_distance is None and tracked.min_distance is not None
+    F = plain.config.num_channels
+    assert tracked.config.num_channels == F + 1 and tracked.config.min_distance_channel == F
+    np.testing.assert_array_equal(np.asarray(tracked.voxels)[:, :F], np.asarray(plain.voxels))
+    _, W_ref, tie, M_ref = _dense_reference(tracked, frames, actives, with_min_distance=True)
+    M = _to_dense(tracked, tracked.config.min_distance_channel)
+    observed = (W_ref > 0) & ~tie
+    assert observed.sum() > 100 and np.sum(M_ref[observed] < 0.1) > 20
+    np.testing.assert_allclose(M[~tie], M_ref[~tie], rtol=1e-4, atol=2e-5)
+    assert np.all(M[W_ref == 0] == 1.0)
+    # render's voxel reads use the pool's channel stride: the same samples either way
+    points = np.random.default_rng(3).uniform(-0.02, 0.02, (500, 3)).astype(np.float32)
+    a, b = tsdf.sample_tsdf(plain, points), tsdf.sample_tsdf(tracked, points)
+    assert np.sum(np.asarray(a[2])) > 20
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(np.asarray(y), np.asarray(x))
 
 
 @pytest.mark.parametrize("truncation", [4.0, 7.0])

@@ -1,6 +1,7 @@
 """TSDF options: the depth slope (sub-pixel depth, distance normal to the surface), the narrow
 full-weight band behind the surface, and the vectorised marching cubes against scikit-image's."""
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -176,19 +177,29 @@ def test_narrow_behind_band_keeps_a_two_sided_sheet_close():
     assert np.percentile(offsets[None], 99) > np.percentile(offsets[1.5], 99)
 
 
-def test_max_edge_step_removes_the_band_edge_of_a_two_sided_sheet():
+SHEET_NORMAL = np.array([0.3, 0.1, 1.0]) / np.linalg.norm([0.3, 0.1, 1.0])
+
+
+@pytest.fixture(scope="module")
+def two_sided_sheet():
+    """The sheet of ``_sheet_views`` fused with a 2-voxel behind band, normal distances and the
+    min_distance channel (which changes no other channel)."""
+    return _sheet_views(tsdf.init(BOUNDS, 64, behind_voxels=2.0, depth_slope=True, track_min_distance=True),
+                        SHEET_NORMAL)
+
+
+def test_max_edge_step_removes_the_band_edge_of_a_two_sided_sheet(two_sided_sheet):
     """A sheet seen from both sides (3 views on one side, 2 on the other) with a 2-voxel behind
     band and normal distances: the band's plateau near 0 ends in a step to the other side's "in
     front" values, meshed as a second surface about 2 voxels off the sheet; max_edge_step=2
     voxels leaves most of it out and keeps the sheet, for both marching cubes. A plane seen from one
     side (a distance field, steps of at most 1 voxel) loses nothing."""
-    normal = np.array([0.3, 0.1, 1.0]) / np.linalg.norm([0.3, 0.1, 1.0])
-    state = _sheet_views(tsdf.init(BOUNDS, 64, behind_voxels=2.0, depth_slope=True), normal)
+    normal, state = SHEET_NORMAL, two_sided_sheet
     vs = float(state.voxel_size)
     for method in ("blocks", "skimage"):
         offsets = {}
         for step in (None, 2.0):
-            mesh = tsdf.extract_mesh(state, method=method, max_edge_step=step)
+            mesh = tsdf.extract_mesh(state, method=method, max_edge_step=step, max_seen_voxels=np.inf)
             central = np.linalg.norm(mesh.vertices, axis=1) < 0.012
             assert central.sum() > 300
             offsets[step] = np.abs(mesh.vertices[central] @ normal) / vs
@@ -204,6 +215,108 @@ def test_max_edge_step_removes_the_band_edge_of_a_two_sided_sheet():
         assert len(full.faces) > 100
         np.testing.assert_array_equal(cut.vertices, full.vertices)
         np.testing.assert_array_equal(cut.faces, full.faces)
+
+
+def test_min_distance_meshes_a_two_sided_sheet_once(two_sided_sheet):
+    """A sheet seen from both sides (3 views on one side, 2 on the other), 2-voxel behind band,
+    normal distances: without the sheet filter the band edge's sign step is meshed as a second
+    surface ~2 voxels off the sheet; with track_min_distance, extract_mesh keeps only crossings
+    some view saw within 1 voxel: one surface, on the sheet, covering its disc."""
+    normal, state = SHEET_NORMAL, two_sided_sheet
+    vs = float(state.voxel_size)
+    # points of the sheet's disc (radius 1.2 cm, away from its rim)
+    a = np.cross(normal, [0.0, 1.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(normal, a)
+    s, t = np.meshgrid(np.linspace(-0.012, 0.012, 41), np.linspace(-0.012, 0.012, 41))
+    keep = s**2 + t**2 < 0.012**2
+    disc = s[keep][:, None] * a + t[keep][:, None] * b
+    for method in ("blocks", "skimage"):
+        offsets = {}
+        # inf, 0: the old extraction; None, 0: the default, the sheet filter; None, 0.05: and the
+        # voxels seen within 0.05 voxel of a surface taken as inside
+        for limit, inside in ((np.inf, 0.0), (None, 0.0), (None, 0.05)):
+            mesh = tsdf.extract_mesh(state, method=method, max_seen_voxels=limit, seen_inside_voxels=inside)
+            central = np.linalg.norm(mesh.vertices, axis=1) < 0.012
+            assert central.sum() > 300
+            offsets[limit, inside] = np.abs(mesh.vertices[central] @ normal) / vs
+            gap = np.min(np.linalg.norm(disc[:, None] - mesh.vertices[None], axis=-1), axis=1) / vs
+            assert np.max(gap) < 1.0  # no hole in the sheet
+        assert np.mean(offsets[np.inf, 0.0] > 1.5) > 0.2  # two surfaces (measured 0.35)
+        assert np.max(offsets[None, 0.0]) < 0.1  # one, on the sheet (measured 0.001 voxel mean)
+        assert np.max(offsets[None, 0.05]) < 0.25  # one, on the sheet (measured max 0.2 voxel)
+    mesh = tsdf.extract_mesh(state, method="blocks")  # the default is the filter alone
+    np.testing.assert_array_equal(mesh.vertices, tsdf.extract_mesh(state, method="blocks", max_seen_voxels=0.75).vertices)
+    with pytest.raises(ValueError, match="track_min_distance"):
+        tsdf.extract_mesh(tsdf.init(BOUNDS, 64), max_seen_voxels=1.0)
+    with pytest.raises(ValueError, match="track_min_distance"):
+        tsdf.extract_mesh(tsdf.init(BOUNDS, 64), seen_inside_voxels=0.1)
+
+
+def test_min_distance_of_a_plane_seen_from_one_side():
+    """A slanted plane seen once: min_distance is the voxel's |sdf| / mu (normal distances with
+    the depth slope, clipped to 1), the sheet filter leaves its mesh unchanged, and
+    seen_inside_voxels moves it by at most that much, outwards."""
+    normal = np.array([0.3, 0.1, 1.0]) / np.linalg.norm([0.3, 0.1, 1.0])
+    T = look_at([0.02, 0.0, 0.1], [0.0, 0.0, 0.0], up=(0.0, 1.0, 0.0))
+    depth = _plane_depth(T, np.zeros(3), normal)
+    plane = tsdf.init(BOUNDS, 64, behind_voxels=2.0, depth_slope=True, track_min_distance=True)
+    plane = tsdf.integrate(plane, depth, np.ones((H, W), bool), K, T)
+    vs = float(plane.voxel_size)
+    mu = plane.config.truncation_voxels * vs
+    V, Wt = _dense(plane)
+    M = _dense(plane.replace(voxels=plane.voxels[:, [2, 1]]))[0]  # the min_distance channel as "tsdf"
+    sdf = (_centres(plane) @ normal) / mu
+    inner = (Wt > 0) & (np.abs(sdf) < 0.9)
+    inner[:8], inner[-8:], inner[:, :8], inner[:, -8:] = False, False, False, False  # away from the image rim
+    assert inner.sum() > 2000
+    np.testing.assert_allclose(M[inner], np.abs(sdf[inner]), atol=0.05 * vs / mu)  # as the TSDF itself
+    np.testing.assert_array_equal(M[Wt == 0], 1.0)
+    for method in ("blocks", "skimage"):
+        full = tsdf.extract_mesh(plane, method=method, max_seen_voxels=np.inf)
+        cut = tsdf.extract_mesh(plane, method=method)
+        assert len(full.faces) > 100
+        np.testing.assert_array_equal(cut.vertices, full.vertices)
+        np.testing.assert_array_equal(cut.faces, full.faces)
+        moved = tsdf.extract_mesh(plane, method=method, seen_inside_voxels=0.2)
+        height = (moved.vertices @ normal) / vs
+        central = np.linalg.norm(moved.vertices, axis=1) < 0.01
+        assert central.sum() > 100
+        # the field min(tsdf, min_distance - 0.2 voxel) steps by 0.2 voxel at the plane, so an edge
+        # across it interpolates a crossing between 0 and 0.2 voxel out; edges in front, at 0.2
+        assert np.all(height[central] > -1e-3) and np.all(height[central] < 0.2 + 1e-3)
+        assert np.mean(np.abs(height[central] - 0.2) < 1e-3) > 0.3
+
+
+def test_seen_inside_voxels_meshes_a_sheet_without_zero_crossing():
+    """Where the two sides of a sheet see it equally and views passing it add a small positive
+    bias, the TSDF stays above 0 on both sides with no zero crossing (the beetle's holes): a
+    volume holding such a field (built by hand around a plane, min_distance = the distance to
+    it) has no surface without seen_inside_voxels, and with it a slab of that half-thickness."""
+    normal = np.array([0.3, 0.1, 1.0]) / np.linalg.norm([0.3, 0.1, 1.0])
+    T = look_at([0.02, 0.0, 0.1], [0.0, 0.0, 0.0], up=(0.0, 1.0, 0.0))
+    state = tsdf.init(BOUNDS, 64, behind_voxels=2.0, depth_slope=True, track_min_distance=True)
+    state = tsdf.integrate(state, _plane_depth(T, np.zeros(3), normal), np.ones((H, W), bool), K, T)
+    vs = float(state.voxel_size)
+    cfg = state.config
+    B, n = cfg.block_size, int(state.num_blocks)
+    local = np.stack(np.meshgrid(*(np.arange(B),) * 3, indexing="ij"), -1).reshape(-1, 3)
+    g = np.asarray(state.block_coords)[:n, None] * B + local[None]  # (n, B^3, 3) voxels
+    x = ((np.asarray(state.origin) + (g + 0.5) * vs) @ normal) / vs  # signed distance, voxels
+    tsdf_ = np.minimum(0.01 + np.abs(x) / 4.0, 1.0)  # above 0 on both sides: no zero crossing
+    voxels = np.asarray(state.voxels).copy()
+    voxels[:n, 0], voxels[:n, 1], voxels[:n, 2] = tsdf_, 10.0, np.minimum(np.abs(x) / 4.0, 1.0)
+    state = state.replace(voxels=jnp.asarray(voxels))
+    for method in ("blocks", "skimage"):
+        assert len(tsdf.extract_mesh(state, method=method).faces) == 0
+        # 0.6 voxel: every grid edge crossing the plane has an end inside the slab
+        new = tsdf.extract_mesh(state, method=method, seen_inside_voxels=0.6)
+        height = (new.vertices @ normal) / vs
+        central = np.linalg.norm(new.vertices, axis=1) < 0.01
+        assert np.sum(central & (height > 0)) > 100 and np.sum(central & (height < 0)) > 100
+        # at 0.6 voxel where both ends of the edge are on its side, nearer across the kink at 0
+        assert np.all((np.abs(height[central]) > 0.3) & (np.abs(height[central]) < 0.6 + 1e-4))
+        assert np.mean(np.abs(np.abs(height[central]) - 0.6) < 1e-4) > 0.3
 
 
 def test_case_table_is_consistent():
