@@ -12,10 +12,20 @@ process CPU time per view; with the load average before and after (the CPU may b
 With ``--mode step`` (or ``both``, side by side on the same capture) it times the single
 jitted per-view function :func:`jmvps.step` instead (one program: compiles on the first view
 only; no feature fallback and no drift correction inside, see :mod:`jmvps.pipeline._step`).
+``--profile`` then traces one more step on the last view (``jax.profiler``) and prints the time
+of its XLA thunks summed by the JAX scope that made them (``jit(_calibrate)``,
+``jit(render)``, ...; exclusive times, ``--profile-depth`` scope levels), the stage breakdown of
+the one compiled program; it needs the program's HLO, compiled a second time (a hit of the
+persistent compilation cache, which it turns on in a temporary folder unless
+``--compilation-cache`` names one).
+
+``--compilation-cache DIR`` sets ``jax_compilation_cache_dir`` (programs compiling in over a
+second are stored there): run twice with the same DIR to time the first view with a warm cache.
 
 Usage:
     python benchmarks/bench_pipeline.py [--views 8] [--capture DIR] [--finish] [--mode session|step|both]
-                                        [--engine auto|step|stages]
+                                        [--engine auto|step|stages] [--profile [--profile-depth 2]]
+                                        [--compilation-cache DIR]
 
 Writes ``benchmarks/results/bench_pipeline.json``.
 """
@@ -45,8 +55,20 @@ def main(argv=None) -> int:
                     help="time the Session (stage breakdown), the jitted jmvps.step, or both")
     ap.add_argument("--engine", choices=("auto", "step", "stages"), default="auto",
                     help="PipelineConfig.engine of the Session (stages: the per-stage breakdown)")
+    ap.add_argument("--profile", action="store_true", help="step mode: trace one later step, time per JAX scope")
+    ap.add_argument("--profile-depth", type=int, default=2, help="scope levels of the --profile table (default 2)")
+    ap.add_argument("--compilation-cache", default=None, help="jax_compilation_cache_dir (persistent compilation cache)")
     ap.add_argument("--out", default=str(OUT))
     args = ap.parse_args(argv)
+    if args.profile and args.mode == "session":
+        ap.error("--profile times jmvps.step: use --mode step or both")
+
+    import jax
+
+    if args.compilation_cache or args.profile:
+        import tempfile
+
+        jax.config.update("jax_compilation_cache_dir", args.compilation_cache or tempfile.mkdtemp(prefix="jmvps_cc_"))
 
     from jmvps import io, pipeline, sim
 
@@ -61,7 +83,8 @@ def main(argv=None) -> int:
     gts = [None] * len(views) if gt is None else list(gt.views)[: args.views]
     config = pipeline.PipelineConfig(engine=args.engine)
     models = pipeline.load_models(config)
-    step_out = _bench_step(cap, views, config, models) if args.mode in ("step", "both") else None
+    step_out = (_bench_step(cap, views, config, models, profile_depth=args.profile_depth if args.profile else None)
+                if args.mode in ("step", "both") else None)
     if args.mode == "step":
         _write(args.out, dict(step=step_out, load_before=load0, load_after=os.getloadavg(), cpus=os.cpu_count(),
                               image_size=list(cap.image_size), config=config.to_dict()))
@@ -119,8 +142,9 @@ def _write(path, out):
     print(f"wrote {path}")
 
 
-def _bench_step(cap, views, config, models):
-    """Per-view wall time of ``jmvps.step`` (the first view compiles the one program)."""
+def _bench_step(cap, views, config, models, *, profile_depth=None):
+    """Per-view wall time of ``jmvps.step`` (the first view compiles the one program); with
+    ``profile_depth``, :func:`_profile_step` on the last view."""
     import jax
 
     import jmvps
@@ -148,7 +172,67 @@ def _bench_step(cap, views, config, models):
     print(f"jmvps.step: first view {res['first_s']:.1f} s (compiles), later views median {res['median_later_s']:.3f} s "
           f"(min {res['min_later_s']:.3f}, CPU {res['cpu_median_later_s']:.2f}), {len(rows)} views in {total:.1f} s, "
           f"{res['fused']} fused\n", flush=True)
+    if profile_depth is not None:
+        res["profile"] = _profile_step(params, state, pipeline.StepView.from_view(views[-1]), profile_depth)
     return res
+
+
+def _profile_step(params, state, view, depth: int, top: int = 25):
+    """Exclusive time of the XLA thunks of one :func:`jmvps.step` call, summed by JAX scope.
+
+    The trace (``jax.profiler``) names each thunk by its HLO instruction; the compiled program's
+    HLO text gives the instruction's ``op_name`` (``jit(_step_jit)/while/body/jit(_calibrate)/...``),
+    whose first ``depth`` scopes after the step's own (control flow left out) name the row. Time
+    is exclusive (nested thunks, e.g. a loop's body, count for their own scope); with the CPU's
+    thread pool the rows may add up to more than the wall time."""
+    import collections
+    import glob
+    import gzip
+    import re
+    import tempfile
+
+    import jax
+
+    import jmvps
+    from jmvps.pipeline import _step
+
+    folder = tempfile.mkdtemp(prefix="jmvps_trace_")
+    t0 = time.perf_counter()
+    with jax.profiler.trace(folder):
+        state, out = jmvps.step(params, state, view)  # (the state given is donated)
+        jax.block_until_ready(out)
+    wall = time.perf_counter() - t0
+    hlo = _step._step_jit.lower(params, state, view).compile().as_text()
+    control = {"while", "body", "cond", "closed_call", "checkpoint", "remat", "pjit"}
+    scope = {}
+    for line in hlo.splitlines():
+        m = re.match(r"\s*(?:ROOT )?%?([\w.\-]+) = .*?op_name=\"([^\"]*)\"", line)
+        if m:
+            parts = [p for p in m.group(2).split("/")[1:] if p not in control and not p.startswith("branch_")]
+            scope[m.group(1)] = "/".join(parts[:depth]) or "(step)"
+    events = json.load(gzip.open(glob.glob(f"{folder}/**/*.trace.json.gz", recursive=True)[0]))["traceEvents"]
+    by_thread = collections.defaultdict(list)
+    for e in events:
+        if e.get("ph") == "X" and e["name"] in scope:
+            by_thread[e["tid"]].append(e)
+    excl = collections.Counter()
+    for es in by_thread.values():
+        es.sort(key=lambda e: (e["ts"], -e["dur"]))
+        child = [0.0] * len(es)
+        stack = []
+        for i, e in enumerate(es):
+            while stack and es[stack[-1]]["ts"] + es[stack[-1]]["dur"] <= e["ts"]:
+                stack.pop()
+            if stack:
+                child[stack[-1]] += e["dur"]
+            stack.append(i)
+        for e, c in zip(es, child):
+            excl[scope[e["name"]]] += (e["dur"] - c) / 1e3
+    total = sum(excl.values())
+    print(f"profile of one step (traced, {wall:.3f} s wall; thunks {total:.0f} ms), by scope:")
+    for name, ms in excl.most_common(top):
+        print(f"  {ms:8.1f} ms  {100 * ms / total:5.1f} %  {name}")
+    return dict(wall_s=wall, depth=depth, scopes_ms=dict(excl.most_common()))
 
 
 if __name__ == "__main__":

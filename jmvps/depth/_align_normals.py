@@ -38,19 +38,30 @@ __all__ = ["align_with_normals"]
 _MIN_PAIRS = 8192  # the smallest eager pair capacity
 _RIDGE = 1e-2  # jmvps.lights.object_centre's default
 _ZOOMS, _ZOOM_POINTS = 2, 64
+_PAIR_CHUNK = 1024  # pair slots per step of the cost's loop (x 400 candidates: 1.6 MB of float32)
 
 
 
 
-def _pair_cost(r, dp, pp, gg, ww):
+def _pair_cost(r, dp, pp, gg, ww, count):
     """Unnormalised cost of every candidate ``r`` (robust: squared misfit capped at 0.01).
 
-    One candidate per loop step (``lax.map`` without batching): measured at 400 candidates x 57k
-    pairs, load 10: 165 ms with batches of 16 (the former setting), 53 ms one at a time."""
-    def one(rk):
-        e = -dp / (pp + rk) - gg
-        return jnp.sum(ww * jnp.minimum(e**2, 0.01))
-    return jax.lax.map(one, r)
+    Only the first ``count`` pair slots hold pairs (the rest weight 0): a ``fori_loop`` with a
+    traced trip count over chunks of ``_PAIR_CHUNK`` slots, every candidate at once in a chunk,
+    so the cost follows the mask's pair count, not the slot capacity (every pair of the image
+    in the pipeline). Measured on the demo view (250 x 250, 53.6k of 124.5k slots used, 400 + 128
+    candidates, with a reference), the former candidate-by-candidate ``lax.map`` over all slots
+    and this back to back at load 4.7: 77 -> 37 ms CPU (chunks of 512-2048 slots within 3 ms of
+    each other, 4096 slower). The summation order differs: the cost is flat at its minimum, so the
+    ratio moved by 3.5e-4 (120.427 -> 120.469), the depth by at most 6.7e-6 (relative)."""
+    def body(i, acc):
+        s0 = i * _PAIR_CHUNK
+        d, p_, g, w = (jax.lax.dynamic_slice_in_dim(a, s0, _PAIR_CHUNK) for a in (dp, pp, gg, ww))
+        e = -d[None] / (p_[None] + r[:, None]) - g[None]
+        return acc + jnp.sum(w[None] * jnp.minimum(e**2, 0.01), axis=1)
+
+    n_chunks = (count + _PAIR_CHUNK - 1) // _PAIR_CHUNK
+    return jax.lax.fori_loop(0, n_chunks, body, jnp.zeros(r.shape, dp.dtype))
 
 
 @functools.partial(jax.jit, static_argnames=("num_candidates", "max_ratio", "max_pairs", "use_reference"))
@@ -73,8 +84,10 @@ def _align(p, normals, confidence, mask, K, standoff, reference_depth, reference
     ww = jnp.concatenate([jnp.minimum(lam[:, 1:], lam[:, :-1]).ravel(), jnp.minimum(lam[1:, :], lam[:-1, :]).ravel()])
     count = jnp.sum(ok, dtype=jnp.int32)
     cap = ok.size if max_pairs is None else int(min(max_pairs, ok.size))
-    idx = jnp.nonzero(ok, size=cap, fill_value=0)[0]
-    used = jnp.arange(cap) < count
+    slots = -(-cap // _PAIR_CHUNK) * _PAIR_CHUNK  # whole chunks; the slots beyond cap weigh 0
+    idx = jnp.nonzero(ok, size=slots, fill_value=0)[0]
+    n_used = jnp.minimum(count, cap)
+    used = jnp.arange(slots) < n_used
     pmed = _masked_median(p, mask)
     pmin = jnp.min(jnp.where(mask, p, jnp.inf))
     terms = (jnp.where(used, dp[idx], 0.0), jnp.where(used, pp[idx], pmed), jnp.where(used, gg[idx], 0.0),
@@ -83,7 +96,7 @@ def _align(p, normals, confidence, mask, K, standoff, reference_depth, reference
 
     def cost(r):
         # grad log z = -grad p / (p + r) (midpoint value of p for the pair)
-        return _pair_cost(r, *terms) / wsum
+        return _pair_cost(r, *terms, n_used) / wsum
 
     lo = -pmin + 1e-3 * jnp.abs(pmed)
     hi = max_ratio * jnp.abs(pmed)

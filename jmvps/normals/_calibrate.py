@@ -120,11 +120,18 @@ def _solve3(M, r):
     return jnp.stack([x0, x1, x2], -1) / det[..., None]
 
 
+def _dot3(a, b):
+    """``sum(a * b, -1)`` over a last axis of 3, written out: XLA's CPU reduction over such a
+    short minor axis is ~10x slower than the two adds (measured: ``(62500, 8, 3)``, 5.8 vs 0.5 ms
+    at load 5); the same sum up to its order."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
 def _solve_b(log_e, w, obs, gain, d):
     """Per-pixel least-squares ``b`` for intensities ``exp(log_e)``: ``(b, A, M_regularised, ok)``."""
-    A = (jnp.exp(log_e) * gain)[..., None] * d  # (H, W, L, 3)
-    M = jnp.einsum("hwl,hwli,hwlj->hwij", w, A, A)
-    r = jnp.einsum("hwl,hwli,hwl->hwi", w, A, obs)
+    A = (jnp.exp(log_e) * gain)[..., None] * d  # (..., L, 3), pixels (H, W) or packed (P,)
+    M = jnp.einsum("...l,...li,...lj->...ij", w, A, A)
+    r = jnp.einsum("...l,...li,...l->...i", w, A, obs)
     ok = jnp.sum(w, -1) >= 3
     tr = jnp.trace(M, axis1=-2, axis2=-1)[..., None, None]
     M = jnp.where(ok[..., None, None], M + 1e-6 * tr * jnp.eye(3), jnp.eye(3))
@@ -144,53 +151,91 @@ def _residual_and_jacobian(log_e, w, obs, gain, d):
     solves. Measured, the whole calibration at stride 2 on the demo view (125 x 125 pixels, 8
     LEDs): 415 -> 130 ms at load 8, 296 -> 192 ms at load 10.5 (old and new back to back)."""
     b, A, M, ok = _solve_b(log_e, w, obs, gain, d)
-    s = jnp.sum(A * b[..., None, :], -1)  # (H, W, L)
+    s = _dot3(A, b[..., None, :])  # (..., L)
     sw = jnp.sqrt(w)
     r = sw * (obs - s)
-    Y = _solve3(M[..., None, :, :], A)  # (H, W, L, 3) M^-1 A_j
-    G = jnp.sum(A[..., :, None, :] * Y[..., None, :, :], -1)  # (H, W, L_k, L_j) A_k . M^-1 A_j
-    Az = jnp.sum(A * _solve3(M, b)[..., None, :], -1)  # (H, W, L) A_k . M^-1 b
+    Y = _solve3(M[..., None, :, :], A)  # (..., L, 3) M^-1 A_j
+    G = _dot3(A[..., :, None, :], Y[..., None, :, :])  # (..., L_k, L_j) A_k . M^-1 A_j
+    Az = _dot3(A, _solve3(M, b)[..., None, :])  # (..., L) A_k . M^-1 b
     u = w * (obs - 2.0 * s)
-    v = 2e-6 * w * jnp.sum(A * A, -1)
+    v = 2e-6 * w * _dot3(A, A)
     Adb = jnp.where(ok[..., None, None], G * u[..., None, :] - Az[..., :, None] * v[..., None, :], 0.0)
     L = log_e.shape[0]
     J = -sw[..., None] * (jnp.eye(L, dtype=s.dtype) * s[..., None] + Adb)
     return r.reshape(-1), J.reshape(-1, L)
 
 
+#: mask pixels per chunk of the calibration's sums (:func:`_calibrate`)
+_CHUNK = 1024
+
+
 @functools.partial(jax.jit, static_argnames=("iterations", "dark", "cos_min", "outlier"))
 def _calibrate(images, lights, mask, iterations, dark, cos_min, outlier):
+    """Gauss-Newton on ``log e`` over the mask's pixels only.
+
+    The mask pixels are packed (a fixed-size ``jnp.nonzero``) and the normal equations ``J^T J``,
+    ``J^T r`` are summed over chunks of ``_CHUNK`` of them in a ``fori_loop`` with a traced trip
+    count (pixels outside the mask have weight 0 and added exact zeros to the former full-grid
+    sums), so the cost follows the mask's size, and one program serves every mask. The numbers
+    are those of the full-grid sums up to the float32 summation order (demo view: intensities
+    within 1.2e-7, the same residual and observation count). Measured on the demo view (stride 2:
+    125 x 125 grid, 41 % mask, 8 LEDs), full grid vs chunks back to back: 90 -> 40 ms CPU at load
+    5.6, 94-104 -> 38 ms at load 10 (stride 1: 413 -> 152, 411-447 -> 145 ms).
+    """
     e0 = jnp.asarray(lights.intensities, jnp.float32)
+    H, W = mask.shape
+    N = H * W
+    L = e0.shape[0]
     d, gain = pixel_lights(lights._replace(intensities=jnp.ones_like(e0)), mask.shape)  # (H,W,L,3), (H,W,L)
-    obs = jnp.moveaxis(images, 0, -1)  # (H, W, L)
-    m = mask[..., None] & jnp.isfinite(obs) & (obs > 0)
+    flat = mask.reshape(-1)
+    count = jnp.sum(flat, dtype=jnp.int32)
+    cap = -(-N // _CHUNK) * _CHUNK
+    idx = jnp.nonzero(flat, size=cap, fill_value=0)[0]  # mask pixels first; padding repeats pixel 0
+    inside = jnp.arange(cap) < count
+    obs = jnp.moveaxis(images, 0, -1).reshape(N, L)[idx]  # (cap, L)
+    d, gain = d.reshape(N, L, 3)[idx], gain.reshape(N, L)[idx]
+    m = inside[:, None] & jnp.isfinite(obs) & (obs > 0)
     obs = jnp.where(m, obs, 0.0)
     bright = obs >= dark * jnp.max(obs, axis=-1, keepdims=True)
     w0 = (m & bright).astype(jnp.float32)
     # a common scale of the images keeps the normal equations well scaled in float32
     scale = 1.0 / jnp.maximum(jnp.sum(w0 * obs) / jnp.maximum(jnp.sum(w0), 1.0), 1e-12)
     obs = obs * scale
+    n_chunks = (count + _CHUNK - 1) // _CHUNK
+
+    def chunk(a, start):
+        return jax.lax.dynamic_slice_in_dim(a, start, _CHUNK, 0)
 
     def weights(log_e):
-        b = _solve_b(log_e, w0, obs, gain, d)[0]
-        shade = jnp.einsum("hwli,hwi->hwl", d, b)
-        cos = shade / jnp.maximum(jnp.linalg.norm(b, axis=-1, keepdims=True), 1e-12)
-        pred = jnp.exp(log_e) * gain * jnp.maximum(shade, 0.0)
-        rel = jnp.abs(obs - pred) / jnp.maximum(pred, 1e-12)
-        use = m & bright & (jnp.sum(w0, -1, keepdims=True) >= 3) & (cos > cos_min) & (rel < outlier)
-        return use.astype(jnp.float32)
+        def body(i, w):
+            s0 = i * _CHUNK
+            o, dd, g, mm, br, ww0 = (chunk(a, s0) for a in (obs, d, gain, m, bright, w0))
+            b = _solve_b(log_e, ww0, o, g, dd)[0]
+            shade = _dot3(dd, b[:, None, :])
+            cos = shade / jnp.maximum(jnp.sqrt(_dot3(b, b))[:, None], 1e-12)
+            pred = jnp.exp(log_e) * g * jnp.maximum(shade, 0.0)
+            rel = jnp.abs(o - pred) / jnp.maximum(pred, 1e-12)
+            use = mm & br & (jnp.sum(ww0, -1, keepdims=True) >= 3) & (cos > cos_min) & (rel < outlier)
+            return jax.lax.dynamic_update_slice_in_dim(w, use.astype(jnp.float32), s0, 0)
 
-    L = e0.shape[0]
+        return jax.lax.fori_loop(0, n_chunks, body, jnp.zeros((cap, L), jnp.float32))
+
     gauge = jnp.full((1, L), 1.0 / L)  # the mean of log e stays that of the initial guess
 
     def gn(carry, _):
         log_e, w = carry
-        r, J = _residual_and_jacobian(log_e, w, obs, gain, d)  # (P L,), (P L, L)
-        JtJ = J.T @ J
+
+        def body(i, acc):
+            s0 = i * _CHUNK
+            r, J = _residual_and_jacobian(log_e, *(chunk(a, s0) for a in (w, obs, gain, d)))  # (C L,), (C L, L)
+            return acc[0] + J.T @ J, acc[1] + J.T @ r, acc[2] + jnp.sum(r**2)
+
+        zero = (jnp.zeros((L, L), jnp.float32), jnp.zeros((L,), jnp.float32), jnp.zeros((), jnp.float32))
+        JtJ, Jtr, rr = jax.lax.fori_loop(0, n_chunks, body, zero)
         JtJ = JtJ + 1e-6 * jnp.trace(JtJ) / L * jnp.eye(L) + jnp.trace(JtJ) * gauge.T @ gauge
-        step = -jnp.linalg.solve(JtJ, J.T @ r)
+        step = -jnp.linalg.solve(JtJ, Jtr)
         step = jnp.clip(step - jnp.mean(step), -0.2, 0.2)
-        res = jnp.sqrt(jnp.sum(r**2) / jnp.maximum(jnp.sum(w * obs**2), 1e-30))
+        res = jnp.sqrt(rr / jnp.maximum(jnp.sum(w * obs**2), 1e-30))
         return (log_e + step, w), res
 
     log_e = jnp.log(e0)

@@ -44,10 +44,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..geometry import safe_normalize
+from ..geometry import backproject, pixel_rays, safe_normalize
 from ._dropout import DropoutContext, mc_summary, seed_from_key
 from ._least_squares import LeastSquaresConfig, least_squares_pixels
-from ._lights import DistantLights, Lights, NearLights, check_lights, pixel_lights, view_rotations
+from ._lights import (DistantLights, Lights, NearLights, _fill_depth, _lights_at, _rotations_from_rays, check_lights,
+                      pixel_lights, view_rotations)
 from ._obsmap import observation_maps, rotate_about_view_axis
 from ._sparse import LEVEL_PERCENTILE, brightness_level, sparse_features
 from ._weights import Pretrained, _module, load_pretrained
@@ -224,6 +225,13 @@ def estimate_normals_pixels(
     return n, conf, jnp.where(ok, spread, 0.0)
 
 
+def _rotate_lights(R, d):
+    """``(P, L, 3)`` light directions ``R_p d_pk`` for ``(P, 3, 3)`` rotations and ``(P, L, 3)``
+    directions, written out: XLA's CPU batched dot of 3 x 3 by 3 x L blocks (``einsum("pij,pkj->pki")``)
+    took 0.37 ms per chunk of 2048 pixels, this 0.044 ms (load 6.5; equal to 1e-6)."""
+    return R[:, None, :, 0] * d[:, :, 0:1] + R[:, None, :, 1] * d[:, :, 1:2] + R[:, None, :, 2] * d[:, :, 2:3]
+
+
 def _net_static(method, net):
     """Hashable (name, arch, scalar meta) of ``net`` for the jit cache key; None for least squares."""
     if method == "least_squares":
@@ -258,8 +266,13 @@ def _estimate_view(net_params, images, mask, lights, K, seed, *, chunk_size, max
     ``ceil(max_pixels / chunk_size)`` fixed chunks by a fixed-size ``jnp.nonzero`` (a cumsum) and
     only the occupied chunks run (:func:`_over_chunks`, a traced trip count), so a new mask each
     view does not recompile. The gated sparse estimator packs the pixels least squares does not
-    keep a second time and runs the network on those chunks only. Returns the maps and the number
-    of mask pixels left out (beyond ``max_pixels``).
+    keep a second time and runs the network on those chunks only. The light vectors, gains and
+    view rotations are computed per chunk for its pixels only (not for the whole frame, then
+    gathered), and the per-pixel 3 x 3 rotations are written out rather than batched dots:
+    measured on the demo view (250 x 250, 41 % mask, 8 LEDs, 10 samples), old and new back to
+    back at load 7.4-8.5, sparse 59-69 -> 40 ms CPU, least squares 44-45 -> 23 ms; normals equal
+    to 3e-6, confidences to 1.2e-5. Returns the maps and the number of mask pixels left out
+    (beyond ``max_pixels``).
     """
     opts = dict(options)
     net_static = opts.pop("net_static")
@@ -279,24 +292,30 @@ def _estimate_view(net_params, images, mask, lights, K, seed, *, chunk_size, max
     count = jnp.minimum(total, capacity)
     idx = jnp.nonzero(flat, size=cap, fill_value=N)[0].astype(jnp.int32)  # mask pixels first, then N
     idx = jnp.where(jnp.arange(cap) < capacity, idx, N)  # slots beyond the capacity: padding
-    d_cam, gains = pixel_lights(lights, (H, W))
-    d_cam, gains = jnp.reshape(d_cam, (N, L, 3)), jnp.reshape(gains, (N, L))
-    R = jnp.reshape(view_rotations((H, W), K), (N, 3, 3))
+    # per chunk from the pixels' surface points and rays (pixel_lights and view_rotations of the
+    # gathered pixels only: the same numbers, ~40 % of the frame on the demo views)
+    if isinstance(lights, NearLights):
+        X = backproject(_fill_depth(lights.depth), lights.K).reshape(N, 3)
+    rays = None if K is None else pixel_rays(K, H, W).reshape(N, 3)
     raw = images.reshape(L, N).T
 
     def gather(ids):
         # as prepare_pixels, for a chunk of global pixel ids (N = padding slot)
         inside = ids < N
         safe = jnp.minimum(ids, N - 1)
-        r, g = raw[safe], gains[safe]
+        d_c, g = _lights_at(lights, X[safe] if isinstance(lights, NearLights) else jnp.zeros((ids.shape[0], 3), jnp.float32))
+        if rays is None:
+            Rc = jnp.broadcast_to(jnp.diag(jnp.array([1.0, -1.0, -1.0], jnp.float32)), (ids.shape[0], 3, 3))
+        else:
+            Rc = _rotations_from_rays(rays[safe])
+        r = raw[safe]
         valid = inside[:, None] & jnp.isfinite(r) & jnp.isfinite(g) & (g > 0)
         obs = jnp.where(valid, r / jnp.where(valid, g, 1.0), 0.0)
-        Rc = R[safe]
-        dirs = jnp.einsum("pij,pkj->pki", Rc, d_cam[safe])
-        return obs, dirs, valid, Rc, jnp.where(inside, ids, 0)
+        return obs, _rotate_lights(Rc, d_c), valid, Rc, jnp.where(inside, ids, 0)
 
     def to_camera(Rc, n):
-        return jnp.einsum("pji,pj->pi", Rc, n)  # R^T n
+        # R^T n, written out (as _rotate_lights)
+        return Rc[:, 0, :] * n[:, 0:1] + Rc[:, 1, :] * n[:, 1:2] + Rc[:, 2, :] * n[:, 2:3]
 
     spec = (((3,), jnp.float32), ((), jnp.float32), ((), jnp.float32))
     gated = method == "sparse" and ls_gate is not None
@@ -396,7 +415,7 @@ def prepare_pixels(images, lights: Lights, mask, K=None):
     raw = jnp.asarray(images.reshape(L, H * W)[:, idx].T)
     valid = jnp.isfinite(raw) & jnp.isfinite(gains) & (gains > 0)
     obs = jnp.where(valid, raw / jnp.where(valid, gains, 1.0), 0.0)
-    dirs = jnp.einsum("pij,pkj->pki", R, d_cam)
+    dirs = _rotate_lights(R, d_cam)
     return idx, obs, dirs, valid, R
 
 

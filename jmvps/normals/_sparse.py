@@ -142,8 +142,15 @@ class SparsePSNet(nn.Module):
         phi = nn.relu(self.phi2(nn.relu(self.phi1(feats))))
         v = valid[..., None]
         cnt = jnp.sum(valid, axis=-1, keepdims=True).astype(phi.dtype)
-        mean = jnp.sum(jnp.where(v, phi, 0.0), axis=1) / jnp.maximum(cnt, 1.0)
-        mx = jnp.max(jnp.where(v, phi, -jnp.inf), axis=1)
+        # the masked sum and max over the L elements as L - 1 elementwise steps: XLA's CPU
+        # reduction over the middle axis of (P, L, width) took 0.37 / 0.43 ms per 2048 pixels
+        # (8 LEDs, width 48, load 6), these 0.15 / 0.12 ms; the same pooling (sum up to its order)
+        terms = jnp.where(v, phi, 0.0)
+        highs = jnp.where(v, phi, -jnp.inf)
+        total, mx = terms[:, 0], highs[:, 0]
+        for k in range(1, phi.shape[1]):
+            total, mx = total + terms[:, k], jnp.maximum(mx, highs[:, k])
+        mean = total / jnp.maximum(cnt, 1.0)
         mx = jnp.where(cnt > 0, mx, 0.0)
         g = [mean, mx, n0, cnt / 8.0]
         if self.context:

@@ -93,6 +93,15 @@ def shadow_directions(led_positions, K, u, v):
     return jnp.stack([du * inv, dv * inv], -1)
 
 
+def _max_over_lights(x):
+    """``jnp.max(x, 0)`` for ``(L, ...)`` as ``L - 1`` elementwise maxima (the same values): XLA's
+    CPU reduction over the major axis is far slower (``(8, 250, 250)``: 2.7 vs 0.1 ms at load 4.4)."""
+    out = x[0]
+    for k in range(1, x.shape[0]):
+        out = jnp.maximum(out, x[k])
+    return out
+
+
 @jax.jit
 def shadow_edges(images, mask, led_positions, K, *, threshold: float = 0.2, eps: float = 1e-3):
     """Pixel pairs inside the mask that straddle an occluding edge, from the LEDs' cast shadows.
@@ -124,15 +133,15 @@ def shadow_edges(images, mask, led_positions, K, *, threshold: float = 0.2, eps:
     I = jnp.asarray(images, jnp.float32)
     m = jnp.asarray(mask, bool)
     H, W = m.shape
-    top = jnp.max(I, 0)
+    top = _max_over_lights(I)
     scale = jnp.max(jnp.where(m, top, 0.0))
     R = I / (top + eps * jnp.where(scale > 0, scale, 1.0))
     # shadow directions at the pair's first pixel (they turn by ~p_z / f per pixel), separable:
     # (L, 1, W) and (L, H, 1) components, one (L, H, W) normalisation
     a = shadow_directions(led_positions, K, jnp.arange(W, dtype=jnp.float32)[None, :],
                           jnp.arange(H, dtype=jnp.float32)[:, None])  # (L, H, W, 2)
-    s_h = jnp.max(jnp.maximum(0.0, a[:, :, :-1, 0] * (R[:, :, :-1] - R[:, :, 1:])), 0)  # a . (1, 0)
-    s_v = jnp.max(jnp.maximum(0.0, a[:, :-1, :, 1] * (R[:, :-1] - R[:, 1:])), 0)  # a . (0, 1)
+    s_h = _max_over_lights(jnp.maximum(0.0, a[:, :, :-1, 0] * (R[:, :, :-1] - R[:, :, 1:])))  # a . (1, 0)
+    s_v = _max_over_lights(jnp.maximum(0.0, a[:, :-1, :, 1] * (R[:, :-1] - R[:, 1:])))  # a . (0, 1)
     return (s_h > threshold) & m[:, :-1] & m[:, 1:], (s_v > threshold) & m[:-1] & m[1:]
 
 

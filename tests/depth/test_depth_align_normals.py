@@ -50,3 +50,25 @@ def test_bad_input():
     p[3, 3] = np.nan
     with pytest.raises(ValueError, match="NaN"):
         depth.align_with_normals(p, np.zeros((8, 9, 3)), np.ones((8, 9)), m, np.eye(3), 0.1)
+
+
+def test_pair_cost_sums_the_used_slots_chunk_by_chunk():
+    """The chunked candidate cost equals a plain loop over the first ``count`` pair slots; the
+    chunks wholly beyond ``count`` are not read (junk there changes nothing)."""
+    import jax.numpy as jnp
+
+    from jmvps.depth._align_normals import _PAIR_CHUNK, _pair_cost
+
+    rng = np.random.default_rng(3)
+    n, count = 4 * _PAIR_CHUNK, int(2.5 * _PAIR_CHUNK) + 7
+    dp = rng.normal(scale=0.05, size=n).astype(np.float32)
+    pp = rng.uniform(1.0, 2.0, n).astype(np.float32)
+    gg = rng.normal(scale=0.1, size=n).astype(np.float32)
+    ww = rng.uniform(0.0, 1.0, n).astype(np.float32)
+    ww[count:] = 0.0  # what _align stores in the unused slots of the last chunk read
+    ww[3 * _PAIR_CHUNK:] = 1e6  # a chunk never read
+    r = np.array([-0.5, 0.0, 0.3, 2.0, 40.0], np.float32)
+    got = np.asarray(_pair_cost(jnp.asarray(r), *(jnp.asarray(a) for a in (dp, pp, gg, ww)), jnp.int32(count)))
+    want = [sum(float(ww[i]) * min((-float(dp[i]) / (float(pp[i]) + float(rk)) - float(gg[i])) ** 2, 0.01)
+                for i in range(count)) for rk in r]
+    np.testing.assert_allclose(got, want, rtol=1e-5)
