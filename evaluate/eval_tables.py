@@ -301,7 +301,7 @@ def main(argv=None):
     ap.add_argument("--size", type=int, default=250, help="image side in pixels")
     ap.add_argument("--resolution", type=int, default=512, help="TSDF voxels along the longest side")
     ap.add_argument("--samples", type=int, default=10, help="MC-dropout samples")
-    ap.add_argument("--drift", default="incremental+global", help="drift correction of the ablations (default: the CLI's)")
+    ap.add_argument("--drift", default="global", help="drift correction of the ablations (default: the CLI's)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true", help="8 views, 128² px, TSDF 192, S = 4 (a machinery check)")
     ap.add_argument("--work", default="/tmp/jmvps_eval_tables", help="folder for the reconstructions")

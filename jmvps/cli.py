@@ -245,9 +245,9 @@ def _add_reconstruct(subparsers) -> None:
     parser.add_argument("--refine", choices=("eq3", "eq2", "constant", "prior_only"), default="eq3",
                         help="depth refinement (default: eq3, the paper's Eq. 3)")
     parser.add_argument("--drift", choices=("none", "incremental", "global", "incremental+global"),
-                        default="incremental+global",
+                        default="global",
                         help="pose drift correction: IBA-like after each view, MVR-like over all views at the "
-                             "end, or both (default: incremental+global)")
+                             "end, or both (default: global)")
     parser.add_argument("--resolution", metavar="R", type=_count(16), default=512, help="TSDF voxels along the object's bounding box (default: 512)")
     parser.add_argument("--max-views", metavar="N", type=_count(1), default=None, help="stop after N views (resume later)")
     parser.add_argument("--resume", action="store_true", help="continue an interrupted run from DIR/checkpoint")

@@ -18,16 +18,17 @@ from ..register import IcpConfig, TrackerConfig
 #: capture, where a crop compiles once per box size (several seconds each; the full-frame solve
 #: of a 250² view costs ~4 ms more than the crop, ``benchmarks/bench_refine.py``).
 DEFAULT_REFINE = RefineConfig(prior_scale=0.03, crop_to_mask=False)
-#: Frame-to-model ICP with a scale for the live depth (shape from normals is known up to scale),
-#: and a pose-jump gate against the odometry prediction at 6x / 5x the simulator's per-stop
-#: odometry error (0.5 deg, 2 mm RMS): registration only has to correct one stop's odometry
-#: error, so a larger correction is a wrong ICP minimum (the library default, 20 deg / 5 cm,
-#: assumes no odometry). Measured at the Table-1 protocol (36 views, 250 px) with
-#: ``lost_views="odometry"``: spot F 0.059 -> 0.118 (23 -> 36 views fused, mean rotation error
-#: 13.1 -> 3.9 deg); the sculpture unchanged (0.144 / 0.142, no drift correction), but the default
-#: capture with its incremental + global correction 0.818 -> 0.794 (single runs; small changes of
-#: the registration move that figure by ~0.03).
-DEFAULT_TRACKER = TrackerConfig(icp=IcpConfig(estimate_scale=True, max_rotation_jump=0.0524, max_translation_jump=0.01))
+#: Frame-to-model ICP, rigid: the live depth carries its absolute scale
+#: (``PipelineConfig.light_depth_scale="depth"``), so a scale in the ICP only couples with the
+#: shift along the optical axis (measured, default capture, Table-1 protocol, seeds 0 / 1 / 2 with
+#: incremental + global correction: sim(3) F 0.329 / 0.307 / 0.979, rigid 0.978 / 0.312 / 0.298;
+#: with the global correction alone, rigid: 0.971 / 0.974 on seeds 1 / 2, below). A pose-jump gate
+#: against the odometry prediction at 6x / 5x the simulator's per-stop odometry error (0.5 deg,
+#: 2 mm RMS): registration only has to correct one stop's odometry error, so a larger correction
+#: is a wrong ICP minimum (the library default, 20 deg / 5 cm, assumes no odometry). Measured at
+#: the Table-1 protocol (36 views, 250 px) with ``lost_views="odometry"`` (sim(3) ICP then): spot F
+#: 0.059 -> 0.118 (23 -> 36 views fused, mean rotation error 13.1 -> 3.9 deg).
+DEFAULT_TRACKER = TrackerConfig(icp=IcpConfig(estimate_scale=False, max_rotation_jump=0.0524, max_translation_jump=0.01))
 
 __all__ = ["PipelineConfig"]
 
@@ -66,7 +67,9 @@ class PipelineConfig:
             scale, then a rigid ICP re-registers the rescaled depth. Geometry alone determines
             this scale poorly: for a 4 cm object at 10 cm a 1 % scale error and a 1 mm shift along
             the optical axis differ by 0.2 mm at the object's rim (measured: sim(3) ICP leaves
-            1-5 % scale errors). Needs ``calibrate_intensities`` and a fixed exposure.
+            1-5 % scale errors). Needs ``calibrate_intensities`` and a fixed exposure. Off by
+            default since ``light_depth_scale="depth"`` gives every view its absolute scale (a
+            relative chain is then only a source of drift).
         later_scale: where ``photometric_scale`` takes a later view's scale from: ``"albedo"``
             (the albedo ratio to the previous fused view, above: a relative measurement, so its
             errors accumulate along the capture) or ``"photometric"`` (each view's own absolute
@@ -100,9 +103,11 @@ class PipelineConfig:
             / 0.0064, mean rotation error 1.26 / 1.41 / 0.70 deg). The ``"depth"`` views fused at
             the *true* poses give F 0.976 (seed 0; the default's views 0.483): the per-view depth is
             then good enough for F > 0.95 and the registration decides (seeds 0 and 1: frame-to-model
-            ICP drifts ~0.3-0.5 deg per stop in one direction). Not the default until the tracking
-            holds on every seed. Cost per view: two scale searches per pass, 50-190 ms each at
-            stride 2 under load.
+            ICP drifts ~0.3-0.5 deg per stop in one direction). With that absolute scale the
+            registration no longer needs a scale: the default (``"depth"``, rigid ICP in
+            :data:`DEFAULT_TRACKER`, no ``photometric_scale``, ``drift="global"``) gives F 0.971 /
+            0.974 on seeds 1 / 2 (ARD 0.0033, mean rotation error 0.61 deg; see ``drift``). Cost
+            per view: two scale searches per pass, 50-190 ms each at stride 2 under load.
         normals_method: estimator of :func:`jmvps.normals.estimate_normals` (``"sparse"``,
             ``"cnnps"`` or ``"least_squares"``).
         num_samples: MC-dropout samples S.
@@ -164,7 +169,11 @@ class PipelineConfig:
             ``"incremental+global"`` (both); the final TSDF is re-integrated with the corrected
             poses. The global correction is a pose graph over all overlapping pairs (neighbours and
             loop closures) followed by ``model_rounds`` rounds of re-registering every view to the
-            model fused from all views.
+            model fused from all views. Default ``"global"``: with the default per-view depth the
+            incremental correction breaks the loop closure (measured, seed 1, rigid ICP: none F
+            0.352 with all 35 later views registered but 4.4 deg of drift by view 30; incremental
+            0.240 and incremental + global 0.312, views 32-35 then rejected by the odometry gate
+            where the model's first views come back into sight; global 0.971).
         model_rounds: global correction only: rounds of frame-to-whole-model re-registration after
             the pose graph. Pairwise constraints between two refined depth maps carry each map's own
             low-frequency shape error (measured on the default sculpture: 0.3-0.6° per pair even
@@ -200,9 +209,9 @@ class PipelineConfig:
     led_mu: float = 1.0
     calibrate_intensities: bool = True
     calibration_stride: int = 2
-    photometric_scale: bool = True
+    photometric_scale: bool = False
     later_scale: Literal["albedo", "photometric"] = "albedo"
-    light_depth_scale: Literal["off", "lights", "depth"] = "off"
+    light_depth_scale: Literal["off", "lights", "depth"] = "depth"
     normals_method: str = "sparse"
     num_samples: int = 10
     depth_prior: Literal["depthnet", "model"] = "depthnet"
@@ -218,7 +227,7 @@ class PipelineConfig:
     track_against: Literal["model", "previous"] = "model"
     realign_with_normals: bool = True
     poses: Literal["estimate", "ground_truth"] = "estimate"
-    drift: Literal["none", "incremental", "global", "incremental+global"] = "incremental"
+    drift: Literal["none", "incremental", "global", "incremental+global"] = "global"
     model_rounds: int = 3
     seed: int = 0
     lost_views: Literal["skip", "odometry"] = "odometry"
