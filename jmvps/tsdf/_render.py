@@ -16,8 +16,23 @@ exit. All rays step together for a fixed number of iterations, then the few stil
 (``+`` then ``-``) the bracket is widened until the trilinearly interpolated TSDF changes sign
 across it and the crossing is refined by regula falsi (secant steps that keep the bracket).
 Normals are the normalised central-difference gradient (one voxel) of the trilinear TSDF. Only
-the rays that hit are refined (gathered into a smaller buffer when they are few). This follows
-the ray casting of KinectFusion (Newcombe et al. 2011) and Open3D's ``VoxelBlockGrid.ray_cast``.
+the rays that hit are refined, gathered ``H W / 16`` at a time (a loop over as many chunks as
+they need). This follows the ray casting of KinectFusion (Newcombe et al. 2011) and Open3D's
+``VoxelBlockGrid.ray_cast``.
+
+Speed. Rays are held per axis (three ``(n,)`` arrays, not ``(n, 3)``) and the trilinear
+interpolation is written out per corner: XLA:CPU runs sums over a last axis of 3 or 8 about 10x
+slower than the same sums elementwise. The sums keep the order of XLA's reduction over such an
+axis; the results equal the ``(n, 8, 3)`` form's to float rounding (pipeline volume below: depth
+identical on 99.6-99.8 % of the hit pixels, at most 1.7e-6 relative; normals within 1e-5 on
+99.9 %, at most 3e-4). The refinement's evaluations go through one concatenated call each (the
+compile time stays that of the ``(n, 8, 3)`` form, ~9 s for 250 x 250 with the pipeline's
+volume). Measured, 250 x 250, the volume of 6 ground-truth views of the default capture fused
+at 512^3 with normals (4184 blocks), 4 later poses, back to back at load 3-5.5: 245 -> 50 ms
+CPU per render (median; 42 ms with the view's object mask as ``mask``). Inside ``jmvps.step``
+(default capture, view 5, old and new step in one process, load 6.5-9): 358 -> 65 ms traced,
+step 1.92 -> 1.64 s CPU median. The block splat of (1) loops over the allocated pool slots only.
+An optional ``mask`` casts only the pixels a caller uses.
 """
 
 from __future__ import annotations
@@ -34,51 +49,68 @@ from ._volume import TsdfVolume
 
 __all__ = ["render", "sample_tsdf"]
 
-_CORNERS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], np.int32)
 _NEAR = 1e-4  # nearest depth a ray starts at, metres
+_SPLAT_CHUNK = 4096  # pool slots splatted per step of _depth_range
 
 
-def _lookup(state: TsdfVolume, g, with_weight: bool = True):
-    """TSDF and weight of integer voxels ``g`` ``(..., 3)``; weight 0 outside / unallocated."""
-    cfg = state.config
-    B, G, R = cfg.block_size, cfg.grid_blocks, cfg.resolution
-    F, V = cfg.num_channels, cfg.voxels_per_block
-    inside = jnp.all((g >= 0) & (g < R), -1)
+def _axis_cells(g, R: int, B: int):
+    """Per-axis part of a voxel lookup: ``(inside, block, local)`` of integer voxel coordinates."""
+    inside = (g >= 0) & (g < R)
     gc = jnp.clip(g, 0, R - 1)
     b = gc // B
-    l = gc - b * B
-    slot = state.block_index[(b[..., 0] * G + b[..., 1]) * G + b[..., 2]]
-    ok = inside & (slot >= 0)
-    local = (l[..., 0] * B + l[..., 1]) * B + l[..., 2]
-    flat = state.voxels.reshape(-1)
-    at = jnp.where(ok, slot, 0) * (F * V) + local
-    tsdf = flat[at]
-    if not with_weight:
-        return tsdf, None
-    weight = jnp.where(ok, flat[at + V], 0.0)
-    return tsdf, weight
+    return inside, b, gc - b * B
+
+
+def _sum8(t):
+    """Sum of 8 arrays in the order a plain ``jnp.sum`` over an axis of 8 takes on XLA:CPU
+    (measured on this build; inside fusions XLA may still differ by float rounding)."""
+    return ((t[0] + t[4]) + (t[2] + t[6])) + ((t[1] + t[5]) + (t[3] + t[7]))
+
+
+def _dot3(a, b):
+    """``sum(a * b, -1)`` of per-axis triples, in the order XLA:CPU reduces an axis of 3."""
+    return (a[0] * b[0] + a[2] * b[2]) + a[1] * b[1]
 
 
 def _trilinear(state: TsdfVolume, points, with_gradient: bool = True, with_weight: bool = True):
-    """Trilinear TSDF at points, its gradient (or None) and the validity (or None)."""
-    q = (points - state.origin) / state.voxel_size - 0.5
-    base = jnp.floor(q)
-    f = q - base
-    g = base.astype(jnp.int32)[..., None, :] + _CORNERS  # (..., 8, 3)
-    vals, wts = _lookup(state, g, with_weight)
-    c = jnp.asarray(_CORNERS, f.dtype)
-    fw = jnp.where(c == 1, f[..., None, :], 1.0 - f[..., None, :])  # (..., 8, 3) per-axis factors
-    w = fw[..., 0] * fw[..., 1] * fw[..., 2]
-    value = jnp.sum(w * vals, -1)
-    valid = jnp.all(wts > 0, -1) if with_weight else None
-    if not with_gradient:
-        return value, None, valid
-    sign = 2.0 * c - 1.0
-    grads = []
+    """Trilinear TSDF at points ``(px, py, pz)`` (three ``(m,)`` arrays, world metres), its
+    gradient ``(gx, gy, gz)`` per metre (or None) and the validity (all 8 voxels observed; or None).
+
+    Written out per axis and per corner (no ``(m, 8, 3)`` arrays, no sums over short axes): XLA:CPU
+    runs reductions over a last axis of 3 or 8 ~10x slower than the same elementwise sums.
+    """
+    cfg = state.config
+    B, G, R = cfg.block_size, cfg.grid_blocks, cfg.resolution
+    F, V = cfg.num_channels, cfg.voxels_per_block
+    flat = state.voxels.reshape(-1)
+    f, cells = [], []
     for a in range(3):
-        others = [fw[..., k] for k in range(3) if k != a]
-        grads.append(jnp.sum(sign[:, a] * others[0] * others[1] * vals, -1))
-    grad = jnp.stack(grads, -1) / state.voxel_size
+        q = (points[a] - state.origin[a]) / state.voxel_size - 0.5
+        base = jnp.floor(q)
+        f.append(q - base)
+        g = base.astype(jnp.int32)
+        cells.append([_axis_cells(g + c, R, B) for c in (0, 1)])
+    fw = [(1.0 - fa, fa) for fa in f]  # per-axis factors of corner offset 0 / 1
+    terms, grads, valid = [], ([], [], []), None
+    for i in (0, 1):
+        for j in (0, 1):
+            for k in (0, 1):
+                (ix, bx, lx), (iy, by, ly), (iz, bz, lz) = cells[0][i], cells[1][j], cells[2][k]
+                slot = state.block_index[(bx * G + by) * G + bz]
+                ok = ix & iy & iz & (slot >= 0)
+                at = jnp.where(ok, slot, 0) * (F * V) + (lx * B + ly) * B + lz
+                val = flat[at]
+                terms.append(fw[0][i] * fw[1][j] * fw[2][k] * val)
+                if with_weight:
+                    seen = ok & (flat[at + V] > 0)
+                    valid = seen if valid is None else valid & seen
+                if with_gradient:
+                    pairs = ((fw[1][j], fw[2][k]), (fw[0][i], fw[2][k]), (fw[0][i], fw[1][j]))
+                    for a, c in enumerate((i, j, k)):
+                        t = pairs[a][0] * pairs[a][1] * val
+                        grads[a].append(t if c else -t)
+    value = _sum8(terms)
+    grad = tuple(_sum8(ga) / state.voxel_size for ga in grads) if with_gradient else None
     return value, grad, valid
 
 
@@ -95,7 +127,9 @@ def sample_tsdf(state: TsdfVolume, points):
 
     Convention: voxel centres at ``origin + (g + 0.5) * voxel_size``.
     """
-    return _trilinear(state, points)
+    points = jnp.asarray(points)
+    value, grad, valid = _trilinear(state, (points[..., 0], points[..., 1], points[..., 2]))
+    return value, jnp.stack(grad, -1), valid
 
 
 def _rotate(x, R):
@@ -113,57 +147,69 @@ def _depth_range(state: TsdfVolume, K, R, o, H, W, footprint: int = 4):
     """
     cfg = state.config
     block_m = state.voxel_size * cfg.block_size
-    used = (state.block_coords[:, 0] >= 0) & state.block_surface
-    centre = state.origin + (state.block_coords.astype(jnp.float32) + 0.5) * block_m
-    Xc = _rotate(centre - o, R)  # (C, 3) camera frame
-    half = 0.5 * block_m * jnp.sum(jnp.abs(R), axis=0)  # half extents of the rotated cube
-    z_min, z_max = Xc[:, 2] - half[2], Xc[:, 2] + half[2]
-    straddles = z_min <= _NEAR  # reaches behind the near plane: it may cover any pixel
-    zi_lo, zi_hi = 1.0 / jnp.maximum(z_min, _NEAR), 1.0 / jnp.maximum(z_max, _NEAR)
-
-    def span(c, h):  # range of (c +- h) / z over z in [z_min, z_max]
-        a, b = c - h, c + h
-        cand = jnp.stack([a * zi_lo, a * zi_hi, b * zi_lo, b * zi_hi])
-        return jnp.min(cand, 0), jnp.max(cand, 0)
-
-    x0, x1 = span(Xc[:, 0], half[0])
-    y0, y1 = span(Xc[:, 1], half[1])
-    fx, s, cx, fy, cy = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
-    u0 = fx * x0 + jnp.minimum(s * y0, s * y1) + cx
-    u1 = fx * x1 + jnp.maximum(s * y0, s * y1) + cx
-    v0, v1 = fy * y0 + cy, fy * y1 + cy
-    big = float(4 * max(H, W))
-    u0, v0 = jnp.where(straddles, -big, u0), jnp.where(straddles, -big, v0)
-    u1, v1 = jnp.where(straddles, big, u1), jnp.where(straddles, big, v1)
-    seen = used & (z_max > _NEAR) & (u1 >= -0.5) & (u0 <= W - 0.5) & (v1 >= -0.5) & (v0 <= H - 0.5)
-    # pixels whose centre lies in the box, with half a pixel of slack for rounding
-    pu0 = jnp.clip(jnp.floor(u0), 0, W - 1).astype(jnp.int32)
-    pu1 = jnp.clip(jnp.ceil(u1), 0, W - 1).astype(jnp.int32)
-    pv0 = jnp.clip(jnp.floor(v0), 0, H - 1).astype(jnp.int32)
-    pv1 = jnp.clip(jnp.ceil(v1), 0, H - 1).astype(jnp.int32)
     P = footprint
     levels = 1
     while max(H, W) > P << (levels - 1):
         levels += 1
     sizes = [(-(-H // 2**l), -(-W // 2**l)) for l in range(levels)]
     offsets = np.concatenate([[0], np.cumsum([h * w for h, w in sizes])])
-    level = jnp.full(pu0.shape, levels - 1, jnp.int32)
-    for l in reversed(range(levels - 1)):
-        fits = ((pu1 >> l) - (pu0 >> l) < P) & ((pv1 >> l) - (pv0 >> l) < P)
-        level = jnp.where(fits, l, level)
-    tiles_w = jnp.asarray([w for _, w in sizes], jnp.int32)[level]
-    base = jnp.asarray(offsets[:-1], jnp.int32)[level]
-    tu0, tu1, tv0, tv1 = pu0 >> level, pu1 >> level, pv0 >> level, pv1 >> level
     total = int(offsets[-1])
-    du = jnp.arange(P, dtype=jnp.int32)
-    tu = tu0[:, None, None] + du[None, None, :]
-    tv = tv0[:, None, None] + du[None, :, None]
-    ok = seen[:, None, None] & (tu <= tu1[:, None, None]) & (tv <= tv1[:, None, None])
-    idx = jnp.where(ok, base[:, None, None] + tv * tiles_w[:, None, None] + tu, total).reshape(-1)
-    near = jnp.broadcast_to(jnp.maximum(z_min, _NEAR)[:, None, None], ok.shape).reshape(-1)
-    far = jnp.broadcast_to(z_max[:, None, None], ok.shape).reshape(-1)
-    zbuf_near = jnp.full((total,), jnp.inf, jnp.float32).at[idx].min(near, mode="drop")
-    zbuf_far = jnp.full((total,), -jnp.inf, jnp.float32).at[idx].max(far, mode="drop")
+    half = 0.5 * block_m * jnp.sum(jnp.abs(R), axis=0)  # half extents of the rotated cube
+    capacity = state.block_coords.shape[0]
+    chunk = min(capacity, _SPLAT_CHUNK)
+
+    def splat(i, bufs):
+        """Splats the pool slots ``[start, start + chunk)`` (the last chunk overlaps the one
+        before it: scatter-min / max are unchanged by a block splatted twice)."""
+        zbuf_near, zbuf_far = bufs
+        start = jnp.minimum(i * chunk, capacity - chunk)
+        coords = lax.dynamic_slice_in_dim(state.block_coords, start, chunk)
+        used = (coords[:, 0] >= 0) & lax.dynamic_slice_in_dim(state.block_surface, start, chunk)
+        centre = state.origin + (coords.astype(jnp.float32) + 0.5) * block_m
+        Xc = _rotate(centre - o, R)  # (chunk, 3) camera frame
+        z_min, z_max = Xc[:, 2] - half[2], Xc[:, 2] + half[2]
+        straddles = z_min <= _NEAR  # reaches behind the near plane: it may cover any pixel
+        zi_lo, zi_hi = 1.0 / jnp.maximum(z_min, _NEAR), 1.0 / jnp.maximum(z_max, _NEAR)
+
+        def span(c, h):  # range of (c +- h) / z over z in [z_min, z_max]
+            a, b = c - h, c + h
+            cand = jnp.stack([a * zi_lo, a * zi_hi, b * zi_lo, b * zi_hi])
+            return jnp.min(cand, 0), jnp.max(cand, 0)
+
+        x0, x1 = span(Xc[:, 0], half[0])
+        y0, y1 = span(Xc[:, 1], half[1])
+        fx, s, cx, fy, cy = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
+        u0 = fx * x0 + jnp.minimum(s * y0, s * y1) + cx
+        u1 = fx * x1 + jnp.maximum(s * y0, s * y1) + cx
+        v0, v1 = fy * y0 + cy, fy * y1 + cy
+        big = float(4 * max(H, W))
+        u0, v0 = jnp.where(straddles, -big, u0), jnp.where(straddles, -big, v0)
+        u1, v1 = jnp.where(straddles, big, u1), jnp.where(straddles, big, v1)
+        seen = used & (z_max > _NEAR) & (u1 >= -0.5) & (u0 <= W - 0.5) & (v1 >= -0.5) & (v0 <= H - 0.5)
+        # pixels whose centre lies in the box, with half a pixel of slack for rounding
+        pu0 = jnp.clip(jnp.floor(u0), 0, W - 1).astype(jnp.int32)
+        pu1 = jnp.clip(jnp.ceil(u1), 0, W - 1).astype(jnp.int32)
+        pv0 = jnp.clip(jnp.floor(v0), 0, H - 1).astype(jnp.int32)
+        pv1 = jnp.clip(jnp.ceil(v1), 0, H - 1).astype(jnp.int32)
+        level = jnp.full(pu0.shape, levels - 1, jnp.int32)
+        for l in reversed(range(levels - 1)):
+            fits = ((pu1 >> l) - (pu0 >> l) < P) & ((pv1 >> l) - (pv0 >> l) < P)
+            level = jnp.where(fits, l, level)
+        tiles_w = jnp.asarray([w for _, w in sizes], jnp.int32)[level]
+        base = jnp.asarray(offsets[:-1], jnp.int32)[level]
+        tu0, tu1, tv0, tv1 = pu0 >> level, pu1 >> level, pv0 >> level, pv1 >> level
+        du = jnp.arange(P, dtype=jnp.int32)
+        tu = tu0[:, None, None] + du[None, None, :]
+        tv = tv0[:, None, None] + du[None, :, None]
+        ok = seen[:, None, None] & (tu <= tu1[:, None, None]) & (tv <= tv1[:, None, None])
+        idx = jnp.where(ok, base[:, None, None] + tv * tiles_w[:, None, None] + tu, total).reshape(-1)
+        near = jnp.broadcast_to(jnp.maximum(z_min, _NEAR)[:, None, None], ok.shape).reshape(-1)
+        far = jnp.broadcast_to(z_max[:, None, None], ok.shape).reshape(-1)
+        return zbuf_near.at[idx].min(near, mode="drop"), zbuf_far.at[idx].max(far, mode="drop")
+
+    init = (jnp.full((total,), jnp.inf, jnp.float32), jnp.full((total,), -jnp.inf, jnp.float32))
+    # only the allocated slots [0, num_blocks) are splatted: the work follows the block count
+    zbuf_near, zbuf_far = lax.fori_loop(0, (state.num_blocks + chunk - 1) // chunk, splat, init)
     pv = jnp.repeat(jnp.arange(H, dtype=jnp.int32), W)
     pu = jnp.tile(jnp.arange(W, dtype=jnp.int32), H)
     z_start = jnp.full((H * W,), jnp.inf, jnp.float32)
@@ -209,8 +255,30 @@ def _on_subset(flags, fractions, fn, inputs, outputs):
     return lax.switch(choice, [branch(s) for s in sizes], (inputs, outputs))
 
 
+def _on_chunks(flags, chunk: int, fn, inputs, outputs):
+    """Applies ``fn`` to the rows where ``flags`` is set, ``chunk`` rows at a time (a loop over
+    as many chunks as the rows need): the work follows the row count in steps of ``chunk``,
+    and ``fn`` is compiled once (``_on_subset`` compiles it once per buffer size).
+
+    ``fn(inputs_subset) -> outputs_subset``; rows of ``outputs`` not in the subset are kept.
+    Padding rows of the last chunk repeat row ``n - 1`` of the inputs; their outputs are dropped.
+    """
+    n = flags.shape[0]
+    count = jnp.sum(flags, dtype=jnp.int32)
+    order = _compact(flags, -(-n // chunk) * chunk)
+
+    def body(i, outs):
+        idx = lax.dynamic_slice(order, (i * chunk,), (chunk,))
+        sub = jax.tree_util.tree_map(lambda a: jnp.take(a, idx, axis=0, mode="clip"), inputs)
+        res = fn(sub)
+        return jax.tree_util.tree_map(lambda a, r: a.at[idx].set(r, mode="drop"), outs, res)
+
+    return lax.fori_loop(0, (count + chunk - 1) // chunk, body, outputs)
+
+
 @functools.partial(jax.jit, static_argnames=("shape", "max_steps", "refine_steps"))
-def render(state: TsdfVolume, K, T_world_cam, shape, *, max_steps: int | None = None, refine_steps: int = 2):
+def render(state: TsdfVolume, K, T_world_cam, shape, *, max_steps: int | None = None, refine_steps: int = 2,
+           mask=None):
     """Renders the fused surface from a camera.
 
     Args:
@@ -223,6 +291,9 @@ def render(state: TsdfVolume, K, T_world_cam, shape, *, max_steps: int | None = 
             ``32 * block_size``). Rays that graze the surface and run out of steps report no hit.
         refine_steps: Newton steps on the trilinear TSDF inside the bracket of the crossing
             (regula falsi where a Newton step would leave it).
+        mask: optional ``(H, W)`` bool: only these pixels' rays are cast (the others report no
+            hit); None (default) casts every pixel. The rays that are cast give the same depth
+            and normal as without a mask.
 
     Returns:
         ``(depth, normals)``: ``(H, W)`` z-depth in metres (0 where no surface is hit) and
@@ -239,8 +310,10 @@ def render(state: TsdfVolume, K, T_world_cam, shape, *, max_steps: int | None = 
     R, o = T[:3, :3], T[:3, 3]
     n = H * W
     rays_cam = pixel_rays(K, H, W).reshape(-1, 3)
-    dirs = _rotate(rays_cam, R.T)  # world direction per unit of depth
-    norm = jnp.sqrt(jnp.sum(dirs * dirs, -1))
+    rc = (rays_cam[:, 0], rays_cam[:, 1], rays_cam[:, 2])
+    # world direction per unit of depth, per axis (x @ R^T written out)
+    dirs = tuple(rc[0] * R[a, 0] + rc[1] * R[a, 1] + rc[2] * R[a, 2] for a in range(3))
+    norm = jnp.sqrt(_dot3(dirs, dirs))
     vs, mu = state.voxel_size, state.truncation
     lo = state.origin
     B, G = cfg.block_size, cfg.grid_blocks
@@ -258,30 +331,39 @@ def render(state: TsdfVolume, K, T_world_cam, shape, *, max_steps: int | None = 
 
     z_start, z_end = _depth_range(state, K, R, o, H, W)
     alive = z_start < z_end
+    if mask is not None:
+        alive = alive & jnp.asarray(mask, bool).reshape(-1)
+    q0 = tuple((o[a] - lo[a]) / block_m for a in range(3))  # the camera centre in block units
 
     def step(ray, c):
         """One march step of a batch of rays (two lookups: the block code, the voxel's TSDF).
 
         The march reads no weights: an unobserved voxel holds exactly +1, as truncated free
         space does, so a ``+`` to ``-`` change may start from an unobserved voxel; the
-        refinement below checks that all voxels around the crossing are observed."""
-        q0, dq, nrm, ze = ray
+        refinement below checks that all voxels around the crossing are observed.
+        Per axis, elementwise (no ``(m, 3)`` arrays: XLA:CPU is slow on reductions over them)."""
+        dq, nrm, ze = ray[:3], ray[3], ray[4]
         z, z_prev, v_prev, ok_prev, done, hit = c
-        q = q0 + z[:, None] * dq  # position in block units
-        b = jnp.floor(q)
-        inside = jnp.all((b >= 0) & (b < G), -1)
-        bi = jnp.clip(b, 0, G - 1).astype(jnp.int32)
-        cb = jnp.where(inside, code[(bi[:, 0] * G + bi[:, 1]) * G + bi[:, 2]], -2)
+        q = [q0[a] + z * dq[a] for a in range(3)]  # position in block units
+        b = [jnp.floor(qa) for qa in q]
+        inside = functools.reduce(jnp.logical_and, [(ba >= 0) & (ba < G) for ba in b])
+        bi = [jnp.clip(ba, 0, G - 1).astype(jnp.int32) for ba in b]
+        cb = jnp.where(inside, code[(bi[0] * G + bi[1]) * G + bi[2]], -2)
         alloc = cb >= 0
-        l = jnp.clip(jnp.floor((q - b) * B), 0, B - 1).astype(jnp.int32)
-        v = flat[jnp.maximum(cb, 0) * (F * V) + (l[:, 0] * B + l[:, 1]) * B + l[:, 2]]
+        l = [jnp.clip(jnp.floor((qa - ba) * B), 0, B - 1).astype(jnp.int32) for qa, ba in zip(q, b)]
+        v = flat[jnp.maximum(cb, 0) * (F * V) + (l[0] * B + l[1]) * B + l[2]]
         active = ~done
         crossing = active & alloc & ok_prev & (v_prev > 0) & (v < 0)
         # exit of the skipped block (or super-cell) the ray is in
-        size = jnp.where(cb == -1, 1.0, float(S))[:, None]
-        cell = jnp.floor(q / size) * size
-        t_exit = jnp.where(dq > 0, cell + size - q, cell - q) / jnp.where(jnp.abs(dq) > 1e-12, dq, 1e-12)
-        jump = jnp.min(jnp.where(jnp.abs(dq) > 1e-12, t_exit, jnp.inf), -1) + 0.05 * vs / nrm
+        size = jnp.where(cb == -1, 1.0, float(S))
+        jump = None
+        for a in range(3):
+            cell = jnp.floor(q[a] / size) * size
+            moving = jnp.abs(dq[a]) > 1e-12
+            t_exit = jnp.where(dq[a] > 0, cell + size - q[a], cell - q[a]) / jnp.where(moving, dq[a], 1e-12)
+            t_exit = jnp.where(moving, t_exit, jnp.inf)
+            jump = t_exit if jump is None else jnp.minimum(jump, t_exit)
+        jump = jump + 0.05 * vs / nrm
         trace = jnp.clip(jnp.abs(v) * mu, 0.5 * vs, jnp.where(v > 0.99, 0.8, 0.5) * mu) / nrm
         # In the band, aim half a voxel past the zero of the secant through the last two
         # samples (never further than a sphere-tracing step in free space): the next sample
@@ -316,7 +398,7 @@ def render(state: TsdfVolume, K, T_world_cam, shape, *, max_steps: int | None = 
 
     zeros = jnp.zeros(n, jnp.float32)
     carry = (z_start, z_start, zeros, jnp.zeros(n, bool), ~alive, jnp.zeros(n, bool))
-    rays = ((o - lo) / block_m + jnp.zeros_like(dirs), dirs / block_m, norm, z_end)
+    rays = tuple(d / block_m for d in dirs) + (norm, z_end)
     # Phases of growing length, each over the rays still marching, gathered into the smallest
     # buffer that holds them: most rays hit within the first few steps, a few graze on.
     done_steps = 0
@@ -330,24 +412,31 @@ def render(state: TsdfVolume, K, T_world_cam, shape, *, max_steps: int | None = 
     z_hi, z_lo, _, _, _, hit = carry
 
     def refine(args):
-        """Safeguarded Newton on the trilinear TSDF inside the nearest-voxel bracket."""
-        d, nrm, zs, z_lo, z_hi, h = args
+        """Safeguarded Newton on the trilinear TSDF inside the nearest-voxel bracket.
 
-        def at(z):
-            return o + z[:, None] * d
+        Evaluations at several points per ray go through one ``_trilinear`` call on the points
+        concatenated (and the Newton steps through a loop): each call is written out per corner,
+        and one copy instead of twelve keeps the compile time down."""
+        d, nrm, zs, z_lo, z_hi, h = args[:3], args[3], args[4], args[5], args[6], args[7]
+        m = nrm.shape[0]
+
+        def at(z, axis=None, offset=0.0):
+            return tuple(o[a] + z * d[a] + (offset if a == axis else 0.0) for a in range(3))
+
+        def at_many(points):  # k point triples of (m,) -> one triple of (k m,)
+            return tuple(jnp.concatenate([p[a] for p in points]) for a in range(3))
 
         # The bracket comes from nearest-voxel samples: where the trilinear TSDF does not have
         # the right sign at an end yet, move that end out by two voxels.
         z_lo = jnp.maximum(z_lo, zs)
-        v_lo, _, ok_lo = _trilinear(state, at(z_lo), False)
-        v_hi, _, ok_hi = _trilinear(state, at(z_hi), False)
         widen = 2.0 * vs / nrm
+        z_lo2, z_hi2 = z_lo - widen, z_hi + widen
+        vals, _, oks = _trilinear(state, at_many([at(z_lo), at(z_hi), at(z_lo2), at(z_hi2)]), False)
+        (v_lo, v_hi, v2, v3), (ok_lo, ok_hi, ok2, ok3) = vals.reshape(4, m), oks.reshape(4, m)
         grow_lo = ~(ok_lo & (v_lo > 0))
         grow_hi = ~(ok_hi & (v_hi < 0))
-        z_lo = jnp.where(grow_lo, z_lo - widen, z_lo)
-        z_hi = jnp.where(grow_hi, z_hi + widen, z_hi)
-        v2, _, ok2 = _trilinear(state, at(z_lo), False)
-        v3, _, ok3 = _trilinear(state, at(z_hi), False)
+        z_lo = jnp.where(grow_lo, z_lo2, z_lo)
+        z_hi = jnp.where(grow_hi, z_hi2, z_hi)
         v_lo, ok_lo = jnp.where(grow_lo, v2, v_lo), jnp.where(grow_lo, ok2, ok_lo)
         v_hi, ok_hi = jnp.where(grow_hi, v3, v_hi), jnp.where(grow_hi, ok3, ok_hi)
         h = h & ok_lo & ok_hi & (v_lo > 0) & (v_hi < 0)
@@ -355,30 +444,33 @@ def render(state: TsdfVolume, K, T_world_cam, shape, *, max_steps: int | None = 
         def secant(zl, vl, zh, vh):
             return jnp.clip(zl + (zh - zl) * vl / jnp.where(vl - vh > 1e-12, vl - vh, 1.0), zl, zh)
 
-        z = secant(z_lo, v_lo, z_hi, v_hi)
-        for _ in range(refine_steps):
+        def newton_step(_, c):
+            z, z_lo, v_lo, z_hi, v_hi = c
             val, grad, _ = _trilinear(state, at(z), True, False)
             pos = val > 0
             z_lo, v_lo = jnp.where(pos, z, z_lo), jnp.where(pos, val, v_lo)
             z_hi, v_hi = jnp.where(pos, z_hi, z), jnp.where(pos, v_hi, val)
-            slope = jnp.sum(grad * d, -1)  # d tsdf / d depth
+            slope = _dot3(grad, d)  # d tsdf / d depth
             newton = z - val / jnp.where(slope < 0, slope, -1.0)
             inside = (slope < 0) & (newton > z_lo) & (newton < z_hi)
-            z = jnp.where(inside, newton, secant(z_lo, v_lo, z_hi, v_hi))
-        p = at(z)
-        offsets = vs * jnp.eye(3, dtype=jnp.float32)  # central differences over +-1 voxel
-        grad = jnp.stack([_trilinear(state, p + offsets[a], False, False)[0]
-                          - _trilinear(state, p - offsets[a], False, False)[0] for a in range(3)], -1)
-        return h, z, grad
+            return jnp.where(inside, newton, secant(z_lo, v_lo, z_hi, v_hi)), z_lo, v_lo, z_hi, v_hi
 
-    out = (jnp.zeros(n, bool), zeros, jnp.zeros((n, 3), jnp.float32))
-    hit, z_hit, grad = _on_subset(hit, (1 / 4, 1.0), refine, (dirs, norm, z_start, z_lo, z_hi, hit), out)
-    n_cam = _rotate(grad, R)  # world -> camera: R^T g, written for row vectors
-    n_len = jnp.sqrt(jnp.sum(n_cam * n_cam, -1, keepdims=True))
-    hit = hit & (n_len[:, 0] > 0)
-    n_cam = n_cam / jnp.where(n_len > 0, n_len, 1.0)
-    n_cam = jnp.where(jnp.sum(n_cam * rays_cam, -1, keepdims=True) > 0, -n_cam, n_cam)
+        z = secant(z_lo, v_lo, z_hi, v_hi)
+        z = lax.fori_loop(0, refine_steps, newton_step, (z, z_lo, v_lo, z_hi, v_hi))[0]
+        # central differences over +-1 voxel
+        around = [at(z, a, sign * vs) for a in range(3) for sign in (1.0, -1.0)]
+        vals = _trilinear(state, at_many(around), False, False)[0].reshape(6, m)
+        grad = tuple(vals[2 * a] - vals[2 * a + 1] for a in range(3))
+        return (h, z) + grad
+
+    out = (jnp.zeros(n, bool), zeros, zeros, zeros, zeros)
+    hit, z_hit, gx, gy, gz = _on_chunks(hit, -(-n // 16), refine, dirs + (norm, z_start, z_lo, z_hi, hit), out)
+    # world -> camera: R^T g, per axis
+    n_cam = [gx * R[0, a] + gy * R[1, a] + gz * R[2, a] for a in range(3)]
+    n_len = jnp.sqrt(_dot3(n_cam, n_cam))
+    hit = hit & (n_len > 0)
+    n_cam = [c / jnp.where(n_len > 0, n_len, 1.0) for c in n_cam]
+    towards = _dot3(n_cam, rc) > 0
+    n_cam = jnp.stack([jnp.where(hit, jnp.where(towards, -c, c), 0.0) for c in n_cam], -1)
     depth = jnp.where(hit, z_hit, 0.0).reshape(H, W)
-    normals = jnp.where(hit[:, None], n_cam, 0.0).reshape(H, W, 3)
-    return depth, normals
-
+    return depth, n_cam.reshape(H, W, 3)

@@ -142,3 +142,17 @@ def test_block_surface_flags_and_no_recompilation(fused_sphere):
     size = tsdf.render._cache_size()
     depth, _ = tsdf.render(state, K, look_at([-0.05, 0.08, -0.03], [0, 0, 0]), (H, W))
     assert tsdf.render._cache_size() == size and np.asarray(depth).max() > 0
+
+
+def test_render_with_a_mask_casts_only_its_pixels(fused_sphere):
+    state, K, (H, W) = fused_sphere
+    T = look_at([0.07, -0.06, 0.04], [0.0, 0.0, 0.0])
+    depth, normals = (np.asarray(x) for x in tsdf.render(state, K, T, (H, W)))
+    mask = np.zeros((H, W), bool)
+    mask[5:30, 10:40] = True  # a box across the silhouette: hits and misses inside it
+    mask[::3] = False
+    md, mn = (np.asarray(x) for x in tsdf.render(state, K, T, (H, W), mask=mask))
+    assert (depth[mask] > 0).sum() > 50 and (depth[~mask] > 0).sum() > 50
+    assert np.all(md[~mask] == 0) and np.all(mn[~mask] == 0)
+    np.testing.assert_array_equal(md[mask], depth[mask])  # each ray is computed on its own
+    np.testing.assert_array_equal(mn[mask], normals[mask])
