@@ -10,13 +10,17 @@ Per stop ``t`` (all stages are the library's pure, jitted functions; this loop i
    later views: the model (TSDF) rendered at the predicted pose;
 4. refinement, paper Eq. 3 (:func:`jmvps.refine.refine_depth`, prior term scaled by
    ``RefineConfig.prior_scale``), alternating with the normals (the near-field light vectors
-   depend on the depth); the first view's scale is reset to the stand-off;
-5. pose: frame-to-model sim(3) ICP (the refined depth is known up to scale), initialised from
-   odometry, with the feature fallback (:func:`jmvps.register.register_view`); then the depth
-   scale from the inverse-square law (albedo agreement with the previous fused view,
-   ``PipelineConfig.photometric_scale``) and a rigid ICP; a failed view is reported, not fused;
+   depend on the depth); the first view's scale is reset to the stand-off; by default
+   (``PipelineConfig.light_depth_scale="depth"``) every pass puts the light depth and the refined
+   depth at the absolute scale the LED ring's images give (:mod:`jmvps.pipeline._light_scale`);
+5. pose: frame-to-model ICP initialised from odometry (rigid by default; sim(3) with
+   ``IcpConfig.estimate_scale`` when the depth is known only up to scale), with the feature
+   fallback (:func:`jmvps.register.register_view`); optionally the depth scale from the
+   inverse-square law (albedo agreement with the previous fused view,
+   ``PipelineConfig.photometric_scale``, off by default) and a rigid ICP; a failed view is
+   reported, not fused;
 6. TSDF integration (:func:`jmvps.tsdf.integrate`);
-7. drift: an IBA-like sliding-window pose graph after each view, and/or an MVR-like global
+7. drift: an IBA-like sliding-window pose graph after each view, and/or (the default) an MVR-like global
    correction at the end (a pose graph over all overlapping pairs, then rounds of re-registering
    every view to the model fused from all views); the final volume is re-integrated with the
    corrected poses.
