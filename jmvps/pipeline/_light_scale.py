@@ -21,7 +21,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from jmvps.normals._calibrate import _solve_b
+from jmvps.normals._calibrate import _dot3, _solve_b
 from jmvps.normals._lights import NearLights, pixel_lights
 
 __all__ = ["fixed_intensity_residual", "light_depth_scale", "light_depth_scale_jit"]
@@ -52,13 +52,13 @@ def fixed_intensity_residual(images, lights: NearLights, mask, scale, *, stride:
     log_e = jnp.log(e)
     for _ in range(2):
         b = _solve_b(log_e, w, obs, gain, d)[0]
-        shade = jnp.einsum("hwli,hwi->hwl", d, b)
-        cos = shade / jnp.maximum(jnp.linalg.norm(b, axis=-1, keepdims=True), 1e-12)
+        shade = _dot3(d, b[..., None, :])  # (the calibration's written-out dot: XLA:CPU's short-axis sums are slow)
+        cos = shade / jnp.maximum(jnp.sqrt(_dot3(b, b))[..., None], 1e-12)
         pred = e * gain * jnp.maximum(shade, 0.0)
         rel = jnp.abs(obs - pred) / jnp.maximum(pred, 1e-12)
         w = (m & bright & (cos > cos_min) & (rel < outlier)).astype(jnp.float32)
     b, A, _, _ = _solve_b(log_e, w, obs, gain, d)
-    pred = jnp.sum(A * b[..., None, :], -1)
+    pred = _dot3(A, b[..., None, :])
     return jnp.sqrt(jnp.sum(w * (obs - pred) ** 2) / jnp.maximum(jnp.sum(w * obs**2), 1e-30))
 
 
