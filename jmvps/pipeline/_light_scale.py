@@ -21,10 +21,102 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from jmvps.normals._calibrate import _dot3, _solve_b
-from jmvps.normals._lights import NearLights, pixel_lights
+from jmvps.geometry import pixel_rays
+from jmvps.normals._lights import NearLights
 
 __all__ = ["fixed_intensity_residual", "light_depth_scale", "light_depth_scale_jit"]
+
+
+#: packed pixels per chunk of the residual sums (all candidate scales of a grid at once: measured
+#: on the demo view, 1024 / 512 / 256 / 128 -> 33 / 22-27 / 21-32 / 22-35 ms per
+#: :func:`light_depth_scale`, load 2.5-3)
+_CHUNK = 256
+
+
+def _pack(images, lights: NearLights, mask, stride: int, dark: float):
+    """The subsampled view's usable pixels, packed (a fixed-size ``jnp.nonzero``) with the LED
+    axis first and the pixels last (the per-pixel sums below then add rows of contiguous
+    vectors; XLA:CPU's reductions over a short minor axis are ~10x slower): ``(X0, obs, m0,
+    count)`` with ``X0`` ``(3, cap)`` camera-frame points at ``lights.depth``, ``obs`` ``(L, cap)``
+    observations over their mean, ``m0`` the usable (finite, positive, not dark) ones and
+    ``count`` the packed pixels (``mask`` and depth > 0; the rest of ``cap`` is padding)."""
+    images = jnp.asarray(images, jnp.float32)[:, ::stride, ::stride]
+    mask = jnp.asarray(mask, bool)[::stride, ::stride]
+    depth = jnp.asarray(lights.depth, jnp.float32)[::stride, ::stride]
+    K = jnp.asarray(lights.K, jnp.float32).at[:2].divide(float(stride))
+    L, H, W = images.shape
+    N = H * W
+    flat = (mask & (depth > 0)).reshape(-1)
+    count = jnp.sum(flat, dtype=jnp.int32)
+    cap = -(-N // _CHUNK) * _CHUNK
+    idx = jnp.nonzero(flat, size=cap, fill_value=0)[0]
+    inside = jnp.arange(cap) < count
+    X0 = (depth[..., None] * pixel_rays(K, H, W)).reshape(N, 3)[idx].T  # (3, cap)
+    obs = images.reshape(L, N)[:, idx]  # (L, cap)
+    m = inside[None] & jnp.isfinite(obs) & (obs > 0)
+    obs = jnp.where(m, obs, 0.0)
+    m0 = m & (obs >= dark * jnp.max(obs, axis=0, keepdims=True))
+    w0 = m0.astype(jnp.float32)
+    obs = obs / jnp.maximum(jnp.sum(w0 * obs) / jnp.maximum(jnp.sum(w0), 1.0), 1e-12)
+    return X0, obs, m0, count
+
+
+def _residual_sums(scales, X0, obs, m0, lights: NearLights, cos_min: float, outlier: float):
+    """``(num, den)``, each ``(S,)``: the fit's ``sum w (o - pred)^2`` and ``sum w o^2`` over the
+    pixels of ``X0`` (``(3, C)``) for every depth factor of ``scales`` (``(S,)``)."""
+    P = jnp.asarray(lights.positions, jnp.float32)
+    e = jnp.asarray(lights.intensities, jnp.float32)[None, :, None]  # (1, L, 1)
+    s = scales[:, None, None]
+    v = [P[None, :, k, None] - s * X0[None, k:k + 1] for k in range(3)]  # 3 x (S, L, C) surface -> LED
+    dist = jnp.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    d = [c / dist for c in v]
+    cos_axis = jnp.clip(-d[2], 1e-6, 1.0)
+    gain = e * cos_axis ** jnp.asarray(lights.mu, jnp.float32) * (jnp.asarray(lights.reference_distance, jnp.float32) / dist) ** 2
+    A = [gain * c for c in d]
+    o = obs[None]
+
+    def solve(w):
+        wA = [w * a for a in A]
+        m00, m01, m02 = (jnp.sum(wA[0] * A[k], 1) for k in range(3))
+        m11, m12, m22 = jnp.sum(wA[1] * A[1], 1), jnp.sum(wA[1] * A[2], 1), jnp.sum(wA[2] * A[2], 1)
+        r = [jnp.sum(wa * o, 1) for wa in wA]
+        ok = jnp.sum(w, 1) >= 3
+        eps = 1e-6 * (m00 + m11 + m22)
+        m00, m11, m22 = (jnp.where(ok, x + eps, 1.0) for x in (m00, m11, m22))
+        m01, m02, m12 = (jnp.where(ok, x, 0.0) for x in (m01, m02, m12))
+        a00, a01, a02 = m11 * m22 - m12 * m12, m02 * m12 - m01 * m22, m01 * m12 - m02 * m11
+        a11, a12, a22 = m00 * m22 - m02 * m02, m01 * m02 - m00 * m12, m00 * m11 - m01 * m01
+        det = m00 * a00 + m01 * a01 + m02 * a02
+        b = [(a00 * r[0] + a01 * r[1] + a02 * r[2]) / det, (a01 * r[0] + a11 * r[1] + a12 * r[2]) / det,
+             (a02 * r[0] + a12 * r[1] + a22 * r[2]) / det]
+        return [jnp.where(ok, x, 0.0)[:, None] for x in b]  # 3 x (S, 1, C)
+
+    w = jnp.broadcast_to(m0[None], A[0].shape).astype(jnp.float32)
+    for _ in range(2):
+        b = solve(w)
+        shade = A[0] * b[0] + A[1] * b[1] + A[2] * b[2]  # e g (l . b)
+        cos = shade / jnp.maximum(gain * jnp.sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2]), 1e-12)
+        pred = jnp.maximum(shade, 0.0)
+        rel = jnp.abs(o - pred) / jnp.maximum(pred, 1e-12)
+        w = (m0[None] & (cos > cos_min) & (rel < outlier)).astype(jnp.float32)
+    b = solve(w)
+    pred = A[0] * b[0] + A[1] * b[1] + A[2] * b[2]
+    return jnp.sum(w * (o - pred) ** 2, (1, 2)), jnp.sum(w * o * o, (1, 2))
+
+
+def _sums_over_chunks(scales, packed, lights, cos_min, outlier):
+    X0, obs, m0, count = packed
+    n_chunks = (count + _CHUNK - 1) // _CHUNK
+
+    def body(i, acc):
+        s0 = i * _CHUNK
+        sl = lambda a: jax.lax.dynamic_slice_in_dim(a, s0, _CHUNK, 1)  # noqa: E731
+        num, den = _residual_sums(scales, sl(X0), sl(obs), sl(m0), lights, cos_min, outlier)
+        return acc[0] + num, acc[1] + den
+
+    zero = jnp.zeros(scales.shape, jnp.float32)
+    num, den = jax.lax.fori_loop(0, n_chunks, body, (zero, zero))
+    return jnp.sqrt(num / jnp.maximum(den, 1e-30))
 
 
 def fixed_intensity_residual(images, lights: NearLights, mask, scale, *, stride: int = 2, dark: float = 0.05,
@@ -33,48 +125,30 @@ def fixed_intensity_residual(images, lights: NearLights, mask, scale, *, stride:
     intensities of ``lights`` fixed and its depth multiplied by ``scale``.
 
     Observations used as in :func:`jmvps.normals.calibrate_intensities` (bright, lit, consistent:
-    decided twice from the fit). Pure, traceable.
+    decided twice from the fit). Pure, traceable; the sums run over the packed pixels of ``mask``
+    (with depth > 0) only, in chunks.
     """
-    images = jnp.asarray(images, jnp.float32)[:, ::stride, ::stride]
-    mask = jnp.asarray(mask, bool)[::stride, ::stride]
-    depth = jnp.asarray(lights.depth, jnp.float32)[::stride, ::stride]
-    K = jnp.asarray(lights.K, jnp.float32).at[:2].divide(float(stride))
-    e = jnp.asarray(lights.intensities, jnp.float32)
-    sub = NearLights(jnp.asarray(lights.positions, jnp.float32), jnp.ones_like(e), jnp.asarray(lights.mu, jnp.float32),
-                     scale * depth, K, jnp.asarray(lights.reference_distance, jnp.float32))
-    d, gain = pixel_lights(sub, mask.shape)
-    obs = jnp.moveaxis(images, 0, -1)
-    m = mask[..., None] & (depth > 0)[..., None] & jnp.isfinite(obs) & (obs > 0)
-    obs = jnp.where(m, obs, 0.0)
-    bright = obs >= dark * jnp.max(obs, axis=-1, keepdims=True)
-    w = (m & bright).astype(jnp.float32)
-    obs = obs / jnp.maximum(jnp.sum(w * obs) / jnp.maximum(jnp.sum(w), 1.0), 1e-12)
-    log_e = jnp.log(e)
-    for _ in range(2):
-        b = _solve_b(log_e, w, obs, gain, d)[0]
-        shade = _dot3(d, b[..., None, :])  # (the calibration's written-out dot: XLA:CPU's short-axis sums are slow)
-        cos = shade / jnp.maximum(jnp.sqrt(_dot3(b, b))[..., None], 1e-12)
-        pred = e * gain * jnp.maximum(shade, 0.0)
-        rel = jnp.abs(obs - pred) / jnp.maximum(pred, 1e-12)
-        w = (m & bright & (cos > cos_min) & (rel < outlier)).astype(jnp.float32)
-    b, A, _, _ = _solve_b(log_e, w, obs, gain, d)
-    pred = _dot3(A, b[..., None, :])
-    return jnp.sqrt(jnp.sum(w * (obs - pred) ** 2) / jnp.maximum(jnp.sum(w * obs**2), 1e-30))
-
-
+    packed = _pack(images, lights, mask, stride, dark)
+    return _sums_over_chunks(jnp.reshape(jnp.asarray(scale, jnp.float32), (1,)), packed, lights, cos_min, outlier)[0]
 def light_depth_scale(images, lights: NearLights, mask, *, span: float = 0.12, num: int = 9, stride: int = 2,
                       max_log: float = 0.15):
     """``(scale, ok)``: the factor for ``lights.depth`` minimising :func:`fixed_intensity_residual`.
 
     Two grids of ``num`` points (``1 +- span``, then two steps either side of the best point) and
     a parabola through the last grid's minimum and its neighbours. Not ok (scale 1) without an
-    interior minimum or beyond ``exp(+-max_log)``. Traceable; ``2 num`` residual evaluations.
+    interior minimum or beyond ``exp(+-max_log)``. Traceable; ``2 num`` residual evaluations,
+    each grid's ``num`` in one pass over the packed mask pixels. Measured on the demo view (stride
+    2, 42 % mask), the former full-grid ``lax.map`` of 18 evaluations and this back to back:
+    195-218 -> 21-34 ms at load 2.5-3; scale equal to float rounding (3e-7), residual within 2.4e-7
+    relative.
     """
     mask = jnp.asarray(mask, bool) & (jnp.asarray(lights.depth) > 0)
 
+    packed = _pack(images, lights, mask, stride, 0.05)
+
     def grid_res(centre, half):
         grid = centre + jnp.linspace(-half, half, num, dtype=jnp.float32)
-        res = jax.lax.map(lambda s: fixed_intensity_residual(images, lights, mask, s, stride=stride), grid)
+        res = _sums_over_chunks(grid, packed, lights, 0.1, 0.25)  # all candidates in one pass over the pixels
         return grid, jnp.where(jnp.isfinite(res), res, jnp.inf)
 
     grid, res = grid_res(jnp.float32(1.0), jnp.float32(span))
