@@ -253,8 +253,44 @@ def _add_reconstruct(subparsers) -> None:
     parser.add_argument("--resume", action="store_true", help="continue an interrupted run from DIR/checkpoint")
     parser.add_argument("--seed", metavar="S", type=int, default=0, help="seed (MC dropout; and the simulated default object)")
     parser.add_argument("--object", metavar="NAME", default="sculpture", help="built-in object when simulating (default: sculpture)")
+    parser.add_argument("--compilation-cache", metavar="DIR", default=None,
+                        help="JAX's persistent compilation cache, so that the per-view step compiles once per machine "
+                             "instead of once per run (default: $JMVPS_CACHE_DIR, else $XDG_CACHE_HOME/jmvps/jax or "
+                             "~/.cache/jmvps/jax; 'off' disables it; a cache set up through JAX's own configuration wins)")
     _add_progress_option(parser)
     parser.set_defaults(run=_run_reconstruct)
+
+
+def compilation_cache_dir(value: Optional[str] = None, environ=None) -> Optional[str]:
+    """The folder of JAX's persistent compilation cache for ``jmvps reconstruct``: ``value``
+    (``--compilation-cache``), else ``$JMVPS_CACHE_DIR``, else ``$XDG_CACHE_HOME/jmvps/jax``, else
+    ``~/.cache/jmvps/jax``; None for ``"off"`` (either way)."""
+    environ = os.environ if environ is None else environ
+    value = value or environ.get("JMVPS_CACHE_DIR")
+    if value:
+        return None if value.strip().lower() == "off" else os.path.abspath(os.path.expanduser(value))
+    base = environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "jmvps", "jax")
+
+
+def _use_compilation_cache(value: Optional[str]) -> Optional[str]:
+    """Points JAX's persistent compilation cache at :func:`compilation_cache_dir` unless JAX
+    already has one (``JAX_COMPILATION_CACHE_DIR`` or ``jax.config``); returns the folder used.
+    Measured on the demo (load 5): first view 75 s -> 16 s on a run after the first."""
+    import jax
+
+    current = jax.config.jax_compilation_cache_dir
+    if current:
+        return current
+    folder = compilation_cache_dir(value)
+    if folder is not None:
+        try:
+            os.makedirs(folder, exist_ok=True)
+        except OSError as e:  # a read-only home: run without the cache rather than fail
+            print(f"warning: compilation cache {folder}: {e}; compiling without it", file=sys.stderr)
+            return None
+        jax.config.update("jax_compilation_cache_dir", folder)
+    return folder
 
 
 def _run_reconstruct(args) -> int:
@@ -274,6 +310,7 @@ def _run_reconstruct(args) -> int:
         raise CommandError(f"{capture}: not a capture folder (no capture.json)")
     config = PipelineConfig(lights=args.lights, normals_method=args.normals, num_samples=args.samples,
                             refine_mode=args.refine, drift=args.drift, tsdf_resolution=args.resolution, seed=args.seed)
+    _use_compilation_cache(args.compilation_cache)
     res = reconstruct(capture, out, config=config, resume=args.resume, progress=args.progress, max_views=args.max_views)
     if res.mesh is None:
         print(f"stopped after {len(res.names)} views; continue with --resume")

@@ -148,3 +148,17 @@ def test_simulate_bad_input(tmp_path, capsys, args, message):
 def test_python_dash_m_entry_point(tmp_path):
     result = subprocess.run([sys.executable, "-m", "jmvps", "--help"], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0 and "simulate" in result.stdout
+
+
+def test_compilation_cache_folder():
+    """``jmvps reconstruct --compilation-cache``: the option, else $JMVPS_CACHE_DIR, else the XDG
+    cache folder, else ~/.cache; "off" (either way) disables it."""
+    from jmvps.cli import compilation_cache_dir
+
+    home = os.path.expanduser("~")
+    assert compilation_cache_dir(None, {}) == os.path.join(home, ".cache", "jmvps", "jax")
+    assert compilation_cache_dir(None, {"XDG_CACHE_HOME": "/x/cache"}) == "/x/cache/jmvps/jax"
+    assert compilation_cache_dir(None, {"JMVPS_CACHE_DIR": "/y", "XDG_CACHE_HOME": "/x"}) == "/y"
+    assert compilation_cache_dir("/z", {"JMVPS_CACHE_DIR": "/y"}) == "/z"
+    assert compilation_cache_dir("off", {"JMVPS_CACHE_DIR": "/y"}) is None
+    assert compilation_cache_dir(None, {"JMVPS_CACHE_DIR": "OFF"}) is None

@@ -491,27 +491,30 @@ def _step_jit(params: StepParams, state: StepState, view: StepView):
     first = state.num_fused == 0
     key = jax.random.fold_in(state.key, state.index)
 
-    # 1. lights: LCNet, pooled over the stops
-    est = lights_mod.apply(params.lcnet, images, mask, st.lcnet_config)
-    pool = lights_mod.update_pool(state.pool, est.directions, est.intensities)
+    # 1. lights: LCNet, pooled over the stops (named scopes: the rows of bench_pipeline --profile)
+    with jax.named_scope("lights"):
+        est = lights_mod.apply(params.lcnet, images, mask, st.lcnet_config)
+        pool = lights_mod.update_pool(state.pool, est.directions, est.intensities)
     if cfg.lights == "lcnet":
         dirs, ints = pool.directions, pool.intensities
     else:
         dirs, ints = est.directions, est.intensities
 
     # 2. depth prior + metric alignment
-    median = depth_mod.median_image(images)
     T_pred = _predict_pose(state, view, first)
-    model_depth, model_normals = jax.lax.cond(
-        first, lambda: (jnp.zeros(mask.shape, jnp.float32), jnp.zeros(mask.shape + (3,), jnp.float32)),
-        lambda: tuple(tsdf.render(state.volume, K, T_pred, st.image_size)))
+    with jax.named_scope("render"):
+        model_depth, model_normals = jax.lax.cond(
+            first, lambda: (jnp.zeros(mask.shape, jnp.float32), jnp.zeros(mask.shape + (3,), jnp.float32)),
+            lambda: tuple(tsdf.render(state.volume, K, T_pred, st.image_size)))
     model_depth = jnp.where(jnp.isfinite(model_depth), model_depth, 0.0)
     valid_model = mask & (model_depth > 0) & ~first
-    inv = st.depth_model.predict(params.depth, median, mask)
-    fit = depth_mod.align_depth_prior(inv, model_depth, valid_model, robust=True)
-    fitted = depth_mod.inverse_depth_to_depth(fit.scale * inv + fit.shift, mask)
-    rough = depth_mod.align_to_standoff(inv, mask, cfg.standoff - cfg.object_radius / 2).depth
-    prior_depth = jnp.where(jnp.sum(valid_model) >= 50, fitted, rough).astype(jnp.float32)
+    with jax.named_scope("depth_prior"):
+        median = depth_mod.median_image(images)
+        inv = st.depth_model.predict(params.depth, median, mask)
+        fit = depth_mod.align_depth_prior(inv, model_depth, valid_model, robust=True)
+        fitted = depth_mod.inverse_depth_to_depth(fit.scale * inv + fit.shift, mask)
+        rough = depth_mod.align_to_standoff(inv, mask, cfg.standoff - cfg.object_radius / 2).depth
+        prior_depth = jnp.where(jnp.sum(valid_model) >= 50, fitted, rough).astype(jnp.float32)
 
     # 3.-4. normals <-> refinement (the first stop makes one more pass)
     net = None
@@ -521,21 +524,31 @@ def _step_jit(params: StepParams, state: StepState, view: StepView):
     depth_for_lights = jnp.where(valid_model, model_depth, prior_depth)
     passes = max(1, cfg.light_iterations)
     if cfg.drop_edge_islands:
-        islands = refine.shadow_edge_islands(images, mask, params.led_positions, K)
+        with jax.named_scope("islands"):
+            islands = refine.shadow_edge_islands(images, mask, params.led_positions, K)
 
     def one_pass(i, carry):
         depth_l, prior, _, _, _, e_logmean, _ = carry
-        lights, log_e, e_logmean = _light_model(params, state, first & (i == 0), e_logmean, ints, depth_l, mask, images)
+        with jax.named_scope("light_model"):
+            lights, log_e, e_logmean = _light_model(params, state, first & (i == 0), e_logmean, ints, depth_l, mask, images)
         if cfg.light_depth_scale != "off":  # the light vectors at the absolute depth (pooled intensities fixed)
-            k_l, _ = light_depth_scale(images, lights, mask)
+            with jax.named_scope("light_scale"):
+                k_l, _ = light_depth_scale(images, lights, mask)
             lights = lights._replace(depth=(k_l * lights.depth).astype(jnp.float32))
-        normals, conf = normals_mod.estimate_normals(
-            images, lights, mask, key=key, method=cfg.normals_method, K=K, num_samples=cfg.num_samples, net=net)
+        with jax.named_scope("normals"):
+            normals, conf = normals_mod.estimate_normals(
+                images, lights, mask, key=key, method=cfg.normals_method, K=K, num_samples=cfg.num_samples, net=net)
         # the scale from the model where it overlaps (later stops), else (the first stop: no
         # model, valid_model is empty) from the stand-off
-        prior = depth_mod.align_with_normals(inv, normals, conf, mask, K, cfg.standoff, reference_depth=model_depth,
-                                             reference_mask=valid_model)[0].astype(jnp.float32)
-        refined = refine_view(cfg, prior, normals, conf, mask, K)
+        with jax.named_scope("align"):
+            prior = depth_mod.align_with_normals(inv, normals, conf, mask, K, cfg.standoff, reference_depth=model_depth,
+                                                 reference_mask=valid_model)[0].astype(jnp.float32)
+        with jax.named_scope("refine"):
+            # only the pixels with a usable prior (a runtime check would be a host callback, which
+            # keeps the step out of the persistent compilation cache: RefineConfig.traced_checks)
+            usable = mask & jnp.isfinite(prior) & (prior > 0)
+            refined = refine_view(dataclasses.replace(cfg, refine=dataclasses.replace(cfg.refine, traced_checks=False)),
+                                  jnp.where(usable, prior, 1.0), normals, conf, usable, K)
         if cfg.drop_edge_islands:  # not in the stand-off centre, not registered, not fused
             refined = jnp.where(islands, 0.0, refined)
         if cfg.refine_mode != "prior_only":
@@ -544,7 +557,8 @@ def _step_jit(params: StepParams, state: StepState, view: StepView):
             s = jnp.where(jnp.isfinite(dist) & (dist > 0), cfg.standoff / dist, 1.0)
             refined = jnp.where(first, s * refined, refined)
         if cfg.light_depth_scale == "depth" and cfg.refine_mode != "prior_only":
-            k_d, _ = light_depth_scale(images, lights._replace(depth=refined), mask)
+            with jax.named_scope("depth_scale"):
+                k_d, _ = light_depth_scale(images, lights._replace(depth=refined), mask)
             refined = (k_d * refined).astype(jnp.float32)
         return refined, prior, normals, conf, log_e, e_logmean, lights.intensities
 
@@ -564,9 +578,10 @@ def _step_jit(params: StepParams, state: StepState, view: StepView):
         lights = lights._replace(depth=refined)
 
     # 5. registration: sim(3) ICP to the model, then the photometric scale and a rigid ICP
-    ref = register.make_reference(model_depth, K, T_pred, model_normals)
-    icp_cfg = cfg.tracker.icp
-    res = register.track(refined, K, ref, T_pred, config=icp_cfg, normals=normals)
+    with jax.named_scope("register"):
+        ref = register.make_reference(model_depth, K, T_pred, model_normals)
+        icp_cfg = cfg.tracker.icp
+        res = register.track(refined, K, ref, T_pred, config=icp_cfg, normals=normals)
     ok = (res.code == _SUCCESS) & ~first
     scale = jnp.where(ok, res.scale, 1.0)
     depth_reg = (scale * refined).astype(jnp.float32)
@@ -601,7 +616,8 @@ def _step_jit(params: StepParams, state: StepState, view: StepView):
                                   voxel_size=jnp.where(first, placed.voxel_size, state.volume.voxel_size))
     # a failed view integrates nothing (an empty mask allocates and updates no block; a lax.cond
     # would copy the whole voxel pool in its untaken branch)
-    volume = tsdf.integrate(volume, depth_out, mask & fused, K, T, normals=normals)
+    with jax.named_scope("fusion"):
+        volume = tsdf.integrate(volume, depth_out, mask & fused, K, T, normals=normals)
     albedo = albedo_map(images, lights._replace(depth=depth_out), normals, mask) if cfg.photometric_scale else state.prev_albedo
 
     cap = state.log_e.shape[0]

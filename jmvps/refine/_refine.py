@@ -72,6 +72,11 @@ class RefineConfig:
         crop_to_mask: with concrete inputs, solve :func:`refine_depth` on the mask's bounding box
             (a square of side rounded up to 32 px, capped by the frame; each new box size
             compiles once, its position does not). Same minimiser.
+        traced_checks: under ``jit`` a NaN / non-positive prior inside the mask raises a runtime
+            error (``equinox.error_if``). That check is a host callback, and a program holding
+            one is never written to JAX's persistent compilation cache; ``False`` leaves it out
+            (the caller guarantees or sanitises the prior: ``jmvps.step`` refines only the mask
+            pixels with a valid prior). Concrete inputs are always checked.
     """
 
     confidence_floor: float = 1e-2
@@ -81,6 +86,7 @@ class RefineConfig:
     prior_scale: float = 1.0
     solver: SolverConfig = SolverConfig()
     crop_to_mask: bool = True
+    traced_checks: bool = True
 
     def __post_init__(self):
         if not 0.0 < self.confidence_floor <= 1.0:
@@ -122,13 +128,14 @@ def _validate(depth_prior, normals, mask, K, extra=None):
         check_positive_in_mask(depth_prior, mask, "depth_prior")
 
 
-def _prepare(depth_prior, normals, mask, K):
+def _prepare(depth_prior, normals, mask, K, check: bool = True):
     depth_prior = jnp.asarray(depth_prior)
     if not jnp.issubdtype(depth_prior.dtype, jnp.floating):
         depth_prior = depth_prior.astype(jnp.float32)
     dtype = depth_prior.dtype
     mask = jnp.asarray(mask).astype(bool)
-    depth_prior = check_positive_in_mask(depth_prior, mask, "depth_prior")
+    if check:
+        depth_prior = check_positive_in_mask(depth_prior, mask, "depth_prior")
     normals = jnp.asarray(normals, dtype)
     K = jnp.asarray(K, dtype)
     zeta_pd = jnp.log(jnp.where(mask, depth_prior, 1.0))
@@ -309,7 +316,7 @@ def refine_depth(depth_prior, normals, confidence, mask, K, config: RefineConfig
 
 @functools.partial(jax.jit, static_argnames="config")
 def _refine_depth(depth_prior, normals, confidence, mask, K, config):
-    depth_prior, normals, mask, K, zeta_pd = _prepare(depth_prior, normals, mask, K)
+    depth_prior, normals, mask, K, zeta_pd = _prepare(depth_prior, normals, mask, K, config.traced_checks)
     g, _, weight = _normal_gradients(normals, mask, K, config)
     lam = jnp.clip(jnp.nan_to_num(jnp.asarray(confidence, zeta_pd.dtype), nan=0.0), 0.0, 1.0) * weight
     rho = config.prior_scale * jnp.maximum(1.0 - lam, config.confidence_floor)
@@ -331,7 +338,7 @@ def refine_depth_eq2(depth_prior, normals, confidence, mask, K, config: RefineCo
 
 @functools.partial(jax.jit, static_argnames="config")
 def _refine_depth_eq2(depth_prior, normals, mask, K, config):
-    depth_prior, normals, mask, K, zeta_pd = _prepare(depth_prior, normals, mask, K)
+    depth_prior, normals, mask, K, zeta_pd = _prepare(depth_prior, normals, mask, K, config.traced_checks)
     g, usable, _ = _normal_gradients(normals, mask, K, config)
     w = usable.astype(zeta_pd.dtype)
     p = _log_depth_problem(zeta_pd, g, w, jnp.ones_like(zeta_pd), mask, "min")
@@ -358,7 +365,7 @@ def refine_depth_constant_confidence(depth_prior, normals, confidence, mask, K, 
 
 @functools.partial(jax.jit, static_argnames="config")
 def _refine_depth_constant(depth_prior, normals, mask, K, value, config):
-    depth_prior, normals, mask, K, zeta_pd = _prepare(depth_prior, normals, mask, K)
+    depth_prior, normals, mask, K, zeta_pd = _prepare(depth_prior, normals, mask, K, config.traced_checks)
     g, _, weight = _normal_gradients(normals, mask, K, config)
     lam = jnp.clip(jnp.asarray(value, zeta_pd.dtype), 0.0, 1.0) * weight
     rho = config.prior_scale * jnp.maximum(1.0 - lam, config.confidence_floor)
@@ -380,7 +387,7 @@ def integrate_normals(depth_prior, normals, mask, K, prior_weight: float = 1e-2,
 
 @functools.partial(jax.jit, static_argnames=("prior_weight", "config"))
 def _integrate_normals(depth_prior, normals, mask, K, prior_weight, config):
-    depth_prior, normals, mask, K, zeta_pd = _prepare(depth_prior, normals, mask, K)
+    depth_prior, normals, mask, K, zeta_pd = _prepare(depth_prior, normals, mask, K, config.traced_checks)
     g, usable, _ = _normal_gradients(normals, mask, K, config)
     w = usable.astype(zeta_pd.dtype)
     p = _log_depth_problem(zeta_pd, g, w, jnp.full_like(zeta_pd, prior_weight), mask, "min")

@@ -51,6 +51,18 @@ def test_step_compiles_once(stepped):
     assert compiles[1:] == [0] * (len(compiles) - 1), compiles
 
 
+def test_step_can_enter_the_persistent_compilation_cache(capture, stepped):
+    """No host callback in the step's program: JAX never writes a program holding one to its
+    persistent compilation cache (the CLI turns that cache on, so that a run after the first
+    skips most of the compilation)."""
+    from jmvps.pipeline import _step
+
+    cap, _ = capture
+    params, state, _, _ = stepped
+    text = _step._step_jit.lower(params, state, pipeline.StepView.from_view(cap.views[0])).as_text()
+    assert "callback" not in text
+
+
 def test_step_matches_session(capture, models, stepped):
     # (accuracy against the ground truth is measured at full size by benchmarks/ and evaluate/:
     # on this 64-px capture sim(3) ICP leaves 1-3 deg, worse than the odometry it starts from)

@@ -255,6 +255,25 @@ def test_bad_inputs():
         R.RefineConfig(confidence_floor=0.0)
 
 
+def test_traced_checks_off_leaves_no_host_callback():
+    """``RefineConfig(traced_checks=False)``: the jitted refinement holds no host callback (a
+    program around it, ``jmvps.step``, can then enter JAX's persistent compilation cache) and
+    gives the same depth for a valid prior; by default the runtime check is there."""
+    import dataclasses
+
+    z, n, m = analytic_sphere(K, H, W)
+    prior = np.where(m, z, 0.0).astype(np.float32)
+    lam = np.where(m, 0.9, 0.0).astype(np.float32)
+    nf = n.astype(np.float32)
+    on = CONFIGS["cg"]
+    off = dataclasses.replace(on, traced_checks=False)
+    text = lambda c: jax.jit(lambda *a: R.refine_depth(*a, c).depth).lower(prior, nf, lam, m, K).as_text()  # noqa: E731
+    assert "callback" in text(on)
+    assert "callback" not in text(off)
+    np.testing.assert_array_equal(np.asarray(refine_jit(prior, nf, lam, m, K, on).depth),
+                                  np.asarray(refine_jit(prior, nf, lam, m, K, off).depth))
+
+
 def test_grazing_normals_lower_confidence():
     z, n, m = analytic_sphere(K, H, W)
     lam = R.effective_confidence(n.astype(np.float32), np.where(m, 1.0, 0.0), m, K, R.RefineConfig())
