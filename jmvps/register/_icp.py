@@ -561,32 +561,46 @@ def icp(depth, K, reference: IcpReference, T_world_cam_init, *, config: IcpConfi
     log_s = jnp.zeros((), dtype)
     nx = 7 if config.estimate_scale else 6
     remap = config.degeneracy_threshold > 0
-    out = None
-    for level, (stride, iters, max_dist, c) in enumerate(
-        zip(config.strides, config.iterations, config.max_distances, config.noise_bounds)
-    ):
-        d_l = depth[::stride, ::stride]
-        X, live_valid, idx, _ = _select_points(d_l, _level_intrinsics(K, stride), config.max_points)
-        n_live = None if normals is None else jnp.asarray(normals, dtype)[::stride, ::stride].reshape(-1, 3)[idx].T
-        corr = lambda T_, ls: _correspond(T_, ls, X, n_live, live_valid, K, table, depth.shape, config, max_dist)
+    # The live points of every level have the same shape ((3, max_points)), so one compiled
+    # ICP step serves all levels: a loop over the levels with their gates and iteration counts
+    # as data (unrolled per level, the step was 3 copies: 11k of jmvps.step's 113k HLO lines).
+    levels = []
+    for stride in config.strides:
+        X, live_valid, idx, _ = _select_points(depth[::stride, ::stride], _level_intrinsics(K, stride), config.max_points)
+        n_live = (jnp.zeros_like(X) if normals is None
+                  else jnp.asarray(normals, dtype)[::stride, ::stride].reshape(-1, 3)[idx].T)
+        levels.append((X, live_valid, n_live))
+    stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *levels)
+    gates = (jnp.asarray(config.iterations, jnp.int32), jnp.asarray(config.max_distances, dtype),
+             jnp.asarray(config.noise_bounds, dtype))
+
+    def correspond(level, T_, ls, max_dist):
+        X, live_valid, n_live = level
+        return _correspond(T_, ls, X, None if normals is None else n_live, live_valid, K, table, depth.shape, config,
+                           max_dist)
+
+    def surface(level, T_, Xr, Y):
         # the surface whose degeneracy is tested: the live one when its normals are given (e.g.
         # photometric normals; a model rendered from a TSDF has rim and truncation artefacts that
         # make a sphere look like a blob: min eigenvalue ~1e-3 against ~3e-5 with live normals,
         # measured on a 64-px sphere capture), else the reference
-        surface = lambda T_, Xr, Y: (dict(Y=Y) if n_live is None
-                                     else dict(Y=Xr, n_s=_transform(T_.at[:3, 3].set(0.0), n_live)))
+        return dict(Y=Y) if normals is None else dict(Y=Xr, n_s=_transform(T_.at[:3, 3].set(0.0), level[2]))
+
+    def run_level(l, state):
+        level = jax.tree_util.tree_map(lambda a: a[l], stacked)
+        iters, max_dist, c = (g[l] for g in gates)
 
         def step(_, state):
             T_, ls = state
-            Xr, Y, n, d, dist, ok = corr(T_, ls)
+            Xr, Y, n, d, dist, ok = correspond(level, T_, ls, max_dist)
             if config.metric == "point_to_point":
                 w = jnp.where(ok, _kernel_weight(config.kernel, dist, c), 0.0)
-                sol = weighted_procrustes(X.T, Y.T, w)
+                sol = weighted_procrustes(level[0].T, Y.T, w)
                 return jnp.where(sol.code == 0, sol.T_dst_src, T_), ls
             w = jnp.where(ok, _kernel_weight(config.kernel, jnp.abs(_dot3(n, d)), c), 0.0)
             t_ = T_[:3, 3] if config.estimate_scale else None
             if remap:
-                A, g, _, A_s, D = _point_to_plane_system(Xr, n, d, w, t_, **surface(T_, Xr, Y))
+                A, g, _, A_s, D = _point_to_plane_system(Xr, n, d, w, t_, **surface(level, T_, Xr, Y))
             else:
                 A, g, _ = _point_to_plane_system(Xr, n, d, w, t_)
             lam = config.damping * jnp.trace(A) + 1e-12
@@ -600,25 +614,29 @@ def icp(depth, K, reference: IcpReference, T_world_cam_init, *, config: IcpConfi
             ls_new = ls + xi[6] if config.estimate_scale else ls
             return se3_exp(xi[:6]) @ T_, ls_new
 
-        T, log_s = jax.lax.fori_loop(0, iters, step, (T, log_s))
-        if level == len(config.strides) - 1:
-            Xr, Y, n, d, dist, ok = corr(T, log_s)
-            r = jnp.abs(_dot3(n, d)) if config.metric == "point_to_plane" else dist
-            inl = ok & (r <= c)
-            t_ = T[:3, 3] if config.estimate_scale else None
-            A, _, _, A_s, D = _point_to_plane_system(Xr, n, d, jnp.where(ok, 1.0, 0.0), t_, **surface(T, Xr, Y))
-            A = A[:6, :6]
-            num_inl = jnp.sum(inl)
-            num_valid = jnp.sum(live_valid)
-            out = dict(
-                num_valid=num_valid,
-                num_corr=jnp.sum(ok).astype(jnp.int32),
-                ratio=num_inl / jnp.maximum(num_valid, 1),
-                rmse=jnp.sqrt(jnp.sum(jnp.where(inl, r * r, 0.0)) / jnp.maximum(num_inl, 1)),
-                A=A,
-                eig=_normalized_eigenvalues(A_s, D),
-                depth_scale=jnp.sum(jnp.where(ok, Xr[2], 0.0)) / jnp.maximum(jnp.sum(ok), 1),
-            )
+        return jax.lax.fori_loop(0, iters, step, state)
+
+    T, log_s = jax.lax.fori_loop(0, len(levels), run_level, (T, log_s))
+    # the finest level's statistics at the solution
+    level, c = levels[-1], config.noise_bounds[-1]
+    live_valid = level[1]
+    Xr, Y, n, d, dist, ok = correspond(level, T, log_s, config.max_distances[-1])
+    r = jnp.abs(_dot3(n, d)) if config.metric == "point_to_plane" else dist
+    inl = ok & (r <= c)
+    t_ = T[:3, 3] if config.estimate_scale else None
+    A, _, _, A_s, D = _point_to_plane_system(Xr, n, d, jnp.where(ok, 1.0, 0.0), t_, **surface(level, T, Xr, Y))
+    A = A[:6, :6]
+    num_inl = jnp.sum(inl)
+    num_valid = jnp.sum(live_valid)
+    out = dict(
+        num_valid=num_valid,
+        num_corr=jnp.sum(ok).astype(jnp.int32),
+        ratio=num_inl / jnp.maximum(num_valid, 1),
+        rmse=jnp.sqrt(jnp.sum(jnp.where(inl, r * r, 0.0)) / jnp.maximum(num_inl, 1)),
+        A=A,
+        eig=_normalized_eigenvalues(A_s, D),
+        depth_scale=jnp.sum(jnp.where(ok, Xr[2], 0.0)) / jnp.maximum(jnp.sum(ok), 1),
+    )
 
     finite = jnp.all(jnp.isfinite(T)) & jnp.isfinite(log_s)
     T = jnp.where(finite, T, invert_pose(T_world_ref) @ T_world_cam_init)

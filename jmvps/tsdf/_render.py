@@ -229,36 +229,10 @@ def _compact(flags, size):
     return jnp.full((size,), n, jnp.int32).at[pos].set(jnp.arange(n, dtype=jnp.int32), mode="drop")
 
 
-def _on_subset(flags, fractions, fn, inputs, outputs):
-    """Applies ``fn`` to the rows where ``flags`` is set, gathered into the smallest buffer of
-    ``n * fraction`` rows that holds them all (``lax.switch``; the last fraction must be 1).
-
-    ``fn(inputs_subset) -> outputs_subset``; rows of ``outputs`` not in the subset are kept.
-    Padding rows of a buffer repeat row ``n - 1`` of the inputs; their outputs are dropped.
-    """
-    n = flags.shape[0]
-    count = jnp.sum(flags, dtype=jnp.int32)
-    sizes = [max(1, int(np.ceil(n * f))) for f in fractions]
-
-    def branch(size):
-        def run(args):
-            inputs, outputs = args
-            if size >= n:
-                return fn(inputs)
-            idx = _compact(flags, size)
-            sub = jax.tree_util.tree_map(lambda a: jnp.take(a, idx, axis=0, mode="clip"), inputs)
-            res = fn(sub)
-            return jax.tree_util.tree_map(lambda a, r: a.at[idx].set(r, mode="drop"), outputs, res)
-        return run
-
-    choice = sum((count > s).astype(jnp.int32) for s in sizes[:-1])
-    return lax.switch(choice, [branch(s) for s in sizes], (inputs, outputs))
-
-
 def _on_chunks(flags, chunk: int, fn, inputs, outputs):
     """Applies ``fn`` to the rows where ``flags`` is set, ``chunk`` rows at a time (a loop over
     as many chunks as the rows need): the work follows the row count in steps of ``chunk``,
-    and ``fn`` is compiled once (``_on_subset`` compiles it once per buffer size).
+    and ``fn`` is compiled once (a buffer per size would compile it once per size).
 
     ``fn(inputs_subset) -> outputs_subset``; rows of ``outputs`` not in the subset are kept.
     Padding rows of the last chunk repeat row ``n - 1`` of the inputs; their outputs are dropped.
@@ -399,16 +373,25 @@ def render(state: TsdfVolume, K, T_world_cam, shape, *, max_steps: int | None = 
     zeros = jnp.zeros(n, jnp.float32)
     carry = (z_start, z_start, zeros, jnp.zeros(n, bool), ~alive, jnp.zeros(n, bool))
     rays = tuple(d / block_m for d in dirs) + (norm, z_end)
-    # Phases of growing length, each over the rays still marching, gathered into the smallest
-    # buffer that holds them: most rays hit within the first few steps, a few graze on.
-    done_steps = 0
+    # Phases of growing length, each over the rays still marching, gathered into chunks of
+    # n / 16 rays: most rays hit within the first few steps, a few graze on. One march program
+    # serves every phase (a loop over the phases' lengths): buffers of a few sizes per phase
+    # (lax.switch) gave the same numbers with 27 copies of the march step, a third of
+    # jmvps.step's compile time.
+    march_chunk = -(-n // 16)
+    lengths, done_steps = [], 0
     for length in (16, 16, 32, 64, 128, 256, 512):
         length = min(length, max_steps - done_steps)
         if length <= 0:
             break
-        fractions = (1 / 4, 1 / 2, 1.0) if done_steps == 0 else (1 / 32, 1 / 8, 1 / 2, 1.0)
-        rays, carry = _on_subset(~carry[4], fractions, march(length), (rays, carry), (rays, carry))
+        lengths.append(length)
         done_steps += length
+    lengths = jnp.asarray(lengths, jnp.int32)
+
+    def phase(i, rc):
+        return _on_chunks(~rc[1][4], march_chunk, march(lengths[i]), rc, rc)
+
+    rays, carry = lax.fori_loop(0, lengths.shape[0], phase, (rays, carry))
     z_hi, z_lo, _, _, _, hit = carry
 
     def refine(args):
