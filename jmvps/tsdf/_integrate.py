@@ -9,8 +9,8 @@ blocks are projected into the image (nearest pixel) and updated with the running
 
 where ``sdf = D(pi(x)) - z(x)`` is the projective signed distance along the camera's z axis
 (nearest pixel), applied where the pixel is valid and ``sdf > -mu`` (DESIGN.md). Options
-(``TsdfConfig``): ``depth_slope`` takes ``D`` at the voxel's sub-pixel position from the depth
-map's local slope and scales ``sdf`` to the distance normal to the local surface plane;
+(``TsdfConfig``): ``depth_slope`` takes ``sdf`` as the signed distance to the nearest pixel's
+local tangent plane (from the depth map's slopes), normal to the surface;
 ``behind_voxels`` gives samples deeper than that behind the surface ``behind_weight`` times the
 weight (a surface seen from both sides then stays within that depth of the truth);
 ``front_weight`` weighs samples in front of the surface (``sdf > 0``) less. Voxels of the
@@ -41,6 +41,19 @@ new TSDF (0.6 -> 0.15 ms per frame) and the next chunk's features gathered after
 (one carry copy fewer): 15.1 -> 12.3 ms CPU per frame (median, 4 alternating rounds in one
 process, load 8), 39.0 -> 33.0 ms with ``fuse_normals``, 34.6 -> 28.8 ms with the depth slope
 and the 2-voxel behind band; bit-identical volumes in all three.
+Then, where a frame has more than one pixel feature (``fuse_normals``, a per-pixel weight, the
+depth slope): the pixel ids come through the carry one chunk earlier, so each feature's gather
+no longer recomputes the projection in scalar code; the feature table as one flat array per
+feature, pixel id ``H * W`` (no data) gathered as 0 instead of from a padded entry; the first
+chunk's pixel ids materialised (``_materialize``); the depth slope as the nearest pixel's tangent
+plane (offset and unit normal, written per component), so the voxel update needs no projection.
+Per-op 20th percentiles (depth slope, 2-voxel behind band, ``track_min_distance``, load 4-7): 27
+-> 20 ms of thunks per frame before the tangent plane. ``bench_tsdf.py`` (bunny, 3 rounds, CPU
+per frame, against session 8's figures, load 4.6-6.6 now, 6-8 then): that setting 35.7 -> 25.4
+ms (2.15 -> 1.46 of Open3D's VoxelBlockGrid), without ``min_distance`` 32.9 -> 22.4 (1.98 ->
+1.29), ``fuse_normals`` 1.75, the defaults 0.79, with ``track_min_distance`` 0.97. Volumes are
+bit-identical except with the depth slope (the tangent plane differs from the first-order depth
+at second order; eval_tsdf: beetle Chamfer 0.0961 -> 0.0963 mm, the other meshes within 1e-4).
 """
 
 from __future__ import annotations
@@ -265,10 +278,16 @@ def _local_offsets(B):
 
 
 def _depth_slope(d, valid, K, min_cos):
-    """Local slope of a depth map: ``(H, W, 3)`` per pixel ``dD/du``, ``dD/dv`` and the distance
-    scale ``c = |n . r|`` (``n`` the unit normal of the back-projected surface, ``r = K^-1 [u, v, 1]``),
-    which turns a projective distance ``D - z`` near the pixel into the distance normal to the
-    local plane; ``c = 0`` marks pixels seen more grazing than ``min_cos``.
+    """Local tangent plane of a depth map: four ``(H, W)`` arrays per pixel, the offset
+    ``e = n . P`` and the camera-frame unit normal ``n`` (pointing away from the camera) of the
+    plane through the pixel's point ``P = D r`` (``r = K^-1 [u, v, 1]``) spanned by the depth map's
+    slopes ``dD/du, dD/dv``; ``e - n . X`` is then the signed distance of a point ``X`` to that
+    plane, positive in front of it. ``e = n = 0`` marks invalid pixels and those seen more grazing
+    than ``min_cos`` (``n . r / |r|``).
+
+    At the voxel's own sub-pixel position this is the first-order depth ``D + dD/du du + dD/dv dv``
+    minus the voxel's ``z``, scaled by ``c = n . r``, up to second order; per voxel it needs only
+    the voxel's camera-frame position (no projection, no sub-pixel offsets).
 
     Differences are taken between valid pixels only and never across a depth jump (a change of
     more than 8 pixel footprints per pixel, i.e. beyond ~83 degrees of slant): the central
@@ -293,68 +312,96 @@ def _depth_slope(d, valid, K, min_cos):
     gu = slope((inner[0], slice(2, W + 2)), (inner[0], slice(0, W)))
     gv = slope((slice(2, H + 2), inner[1]), (slice(0, H), inner[1]))
     r = pixel_rays(K, H, W)
+    rx, ry = r[..., 0], r[..., 1]  # r[..., 2] == 1
     # Tangents of P = D r: a = dP/du = gu r + D dr/du, b = dP/dv = gv r + D dr/dv, and
-    # (a x b) . r = D^2 / (fx fy) exactly, so c = |n . r| = D^2 / (fx fy |a x b|).
-    a = gu[..., None] * r + (d / fx)[..., None] * jnp.array([1.0, 0.0, 0.0])
-    b = gv[..., None] * r + (d / fy)[..., None] * jnp.stack([-s / fx, jnp.ones_like(s), jnp.zeros_like(s)])
-    n = jnp.linalg.norm(jnp.cross(a, b), axis=-1)
-    c = jnp.where(valid, d * d / (fx * fy * jnp.where(valid, n, 1.0)), 1.0)
-    cos = c / jnp.linalg.norm(r, axis=-1)
-    c = jnp.where(cos >= min_cos, c, 0.0)
-    return jnp.stack([gu, gv, c], -1)
+    # (a x b) . r = D^2 / (fx fy) exactly, so c = |n . r| = D^2 / (fx fy |a x b|). Written per
+    # component (XLA:CPU is slow on reductions and products over axes of 3: ~2.4 -> ~0.3 ms).
+    a0, a1, a2 = gu * rx + d / fx, gu * ry, gu
+    b0, b1, b2 = gv * rx + (d / fy) * (-s / fx), gv * ry + d / fy, gv
+    n0, n1, n2 = a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+    n = jnp.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+    c = d * d / (fx * fy * jnp.where(valid, n, 1.0))  # n . r
+    keep = valid & (c >= min_cos * jnp.sqrt(rx * rx + ry * ry + 1.0))
+    inv = jnp.where(keep, 1.0 / jnp.where(keep, n, 1.0), 0.0)
+    return jnp.where(keep, d * c, 0.0), n0 * inv, n1 * inv, n2 * inv
 
 
-def _update_channels(cfg, old, fe, z, uf, vf, mu, has_weight, frame_weight):
-    """Curless & Levoy update of a chunk of blocks, one ``(CH, V)`` array per channel.
+def _sample(cfg, fe, x, y, z, mu, has_weight, frame_weight):
+    """This frame's sample at each voxel of a chunk of blocks, one ``(CH, V)`` array per entry.
 
     Args:
-        old: the ``F`` voxel channels before the update (tsdf, weight, then attr_weight and the
-            attributes when fused, then min_distance when tracked), each ``(CH, V)``.
         fe: the ``P`` image features at each voxel's nearest pixel, each ``(CH, V)``: depth
-            (0 = none), then the per-pixel weight when ``has_weight``, then the depth slope
-            (``dD/du, dD/dv, c``) when ``cfg.depth_slope``, then the attributes.
-        z: ``(CH, V)`` voxel depth in the camera frame; ``uf, vf``: its sub-pixel position
-            (used with ``cfg.depth_slope``).
+            (0 = none; with ``cfg.depth_slope`` the tangent plane's offset ``e``), then the
+            per-pixel weight when ``has_weight``, then with ``cfg.depth_slope`` the plane's unit
+            normal (3, camera frame), then the attributes.
+        x, y, z: ``(CH, V)`` voxel position in the camera frame (``x, y`` used with
+            ``cfg.depth_slope``).
         frame_weight: the scalar weight of the frame when there is no per-pixel weight.
 
     Returns:
-        The ``F`` updated channels, each ``(CH, V)``.
+        ``[val, w]`` (the truncated distance ``min(sdf / mu, 1)`` and the sample's weight, 0 where
+        the voxel is not updated), then when attributes are fused ``wa`` (the attributes' weight,
+        ``w`` inside the band ``sdf < mu``, else 0) and the attribute features.
     """
     d = fe[0]
     if cfg.depth_slope:
-        # The depth at the voxel's sub-pixel position (first order from its nearest pixel), and
-        # the projective distance scaled to the distance normal to the local plane.
+        # The signed distance to the nearest pixel's local tangent plane (``_depth_slope``).
         k = 1 + has_weight
-        gu, gv, scale = fe[k], fe[k + 1], fe[k + 2]
-        du, dv = uf - jnp.floor(uf + 0.5), vf - jnp.floor(vf + 0.5)
-        sdf = (d + gu * du + gv * dv - z) * scale
-        upd = (d > 0) & (scale > 0) & (sdf > -mu)
+        sdf = d - (fe[k] * x + fe[k + 1] * y + fe[k + 2] * z)
+        upd = (d > 0) & (sdf > -mu)
     else:
         sdf = d - z
         upd = (d > 0) & (sdf > -mu)
+    # Every sample that updates has w > 0 (per-pixel weights are > 0 where valid, and the frame
+    # weight is > 0 when some pixel is), so ``w > 0`` is the update mask from here on.
     w = jnp.where(upd, fe[1] if has_weight else frame_weight, 0.0)
     if cfg.full_weight_voxels < cfg.truncation_voxels:
         w = jnp.where(sdf > -mu * (cfg.full_weight_voxels / cfg.truncation_voxels), w, cfg.behind_weight * w)
     if cfg.front_weight < 1:
         w = jnp.where(sdf > 0, cfg.front_weight * w, w)
-    val = jnp.minimum(sdf / mu, 1.0)
+    out = [jnp.minimum(sdf / mu, 1.0), w]
+    if cfg.num_attributes:
+        first = 1 + has_weight + 3 * cfg.depth_slope
+        out += [jnp.where(sdf < mu, w, 0.0)] + list(fe[first:first + cfg.num_attributes])
+    return out
+
+
+def _update_channels(cfg, old, sample):
+    """Curless & Levoy update of a chunk of blocks with this frame's ``_sample``.
+
+    Args:
+        old: the ``F`` voxel channels before the update (tsdf, weight, then attr_weight and the
+            attributes when fused, then min_distance when tracked), each ``(CH, V)``.
+        sample: ``_sample``'s arrays, each ``(CH, V)``.
+
+    Returns:
+        The ``F`` updated channels, each ``(CH, V)``.
+    """
+    val, w = sample[0], sample[1]
+    upd = w > 0
     T_old, W_old = old[0], old[1]
     W_sum = W_old + w
     T_new = jnp.where(upd, (W_old * T_old + w * val) / jnp.where(upd, W_sum, 1.0), T_old)
     out = [T_new, jnp.minimum(W_sum, cfg.max_weight)]
     if cfg.num_attributes:
-        wa = jnp.where(sdf < mu, w, 0.0)
+        wa = sample[2]
         A_old = old[2]
         A_sum = A_old + wa
         frac = jnp.where(wa > 0, wa / jnp.where(wa > 0, A_sum, 1.0), 0.0)
         out.append(jnp.minimum(A_sum, cfg.max_weight))
-        first = 1 + has_weight + 3 * cfg.depth_slope
         for a in range(cfg.num_attributes):
             o = old[3 + a]
-            out.append(o + frac * (fe[first + a] - o))
+            out.append(o + frac * (sample[3 + a] - o))
     if cfg.track_min_distance:
         out.append(jnp.where(upd, jnp.minimum(old[-1], jnp.abs(val)), old[-1]))
     return out
+
+
+def _materialize(x, one):
+    """``x`` itself, written to buffers: passed through a loop of ``one`` (a traced 0 or 1) trips
+    whose body XLA cannot prove to be the identity, so no consumer fuses ``x``'s computation
+    (``lax.optimization_barrier`` is removed before XLA:CPU's fusion passes)."""
+    return lax.fori_loop(0, one, lambda i, v: jax.tree_util.tree_map(lambda a: a + jnp.minimum(i, 0).astype(a.dtype), v), x)
 
 
 def _integrate_impl(state: TsdfVolume, depth, mask, K, T_world_cam, weight, normals, colours):
@@ -371,27 +418,31 @@ def _integrate_impl(state: TsdfVolume, depth, mask, K, T_world_cam, weight, norm
     state, slots, coords, refused = _allocate(state, ids)
     n_active = jnp.minimum(n_touched, cfg.active)
 
-    # Per-pixel features, one row of the table each (column H * W: no data): depth, (weight),
-    # (depth slope), (normal in world, colour).
+    # Per-pixel features: depth (with the depth slope: the tangent plane's offset), (weight),
+    # (the tangent plane's normal), (normal in world, colour).
     has_weight = weight.ndim == 2
     frame_weight = jnp.where(valid.any(), jnp.max(w_img), 0.0) if not has_weight else None
-    cols = [d[None]]
-    if has_weight:
-        cols.append(w_img[None])
     if cfg.depth_slope:
-        cols.append(jnp.moveaxis(_depth_slope(d, valid, K, cfg.min_cos), -1, 0))
+        e, n0, n1, n2 = _depth_slope(d, valid, K, cfg.min_cos)
+        cols = [e] + ([w_img] if has_weight else []) + [n0, n1, n2]
+    else:
+        cols = [d] + ([w_img] if has_weight else [])
     if normals is not None:
-        cols.append(jnp.moveaxis(_rotate(normals, T_safe[:3, :3].T), -1, 0))
+        R = T_safe[:3, :3]
+        cols += [normals[..., 0] * R[k, 0] + normals[..., 1] * R[k, 1] + normals[..., 2] * R[k, 2] for k in range(3)]
     if colours is not None:
-        cols.append(jnp.moveaxis(colours, -1, 0))
-    table = jnp.concatenate(cols).reshape(-1, H * W)
-    P = table.shape[0]
-    table = jnp.concatenate([table, jnp.zeros((P, 1), table.dtype)], 1)
+        cols += [colours[..., k] for k in range(colours.shape[-1])]
+    # One flat array per feature; pixel id H * W (no data) is out of range and gathers 0. (A
+    # (P, H * W + 1) table with a no-data column, built by concatenation, cost 1.3 ms per frame
+    # with the depth slope, and padding each feature ~0.6 ms: the pad fused into the feature's
+    # computation made it scalar code.)
+    table = [x.reshape(-1) for x in cols]
+    P = len(table)
 
     R_cw, t_cw = _camera_from_world(T_safe)
     vs = state.voxel_size
     off = _rotate((_local_offsets(B) + 0.5) * vs, R_cw.T)  # (V, 3) voxel offsets in its block
-    n_pad = -(-cfg.active // CH) * CH + 2 * CH  # room for the loop's look-ahead
+    n_pad = -(-cfg.active // CH) * CH + 3 * CH  # room for the loop's look-ahead
     slots = jnp.concatenate([slots, jnp.full((n_pad - cfg.active,), C, jnp.int32)])
     coords = jnp.concatenate([coords, jnp.zeros((n_pad - cfg.active, 3), jnp.int32)])
     fx, fy, skew, cx, cy = K[0, 0], K[1, 1], K[0, 1], K[0, 2], K[1, 2]
@@ -412,41 +463,71 @@ def _integrate_impl(state: TsdfVolume, depth, mask, K, T_world_cam, weight, norm
         lo = state.origin + chunk(coords, c).astype(jnp.float32) * (B * vs)
         return _rotate(lo, R_cw.T) + t_cw
 
-    def features(b):
-        """The table rows at each voxel's nearest pixel (pixel-centre convention ``u = floor(x + 0.5)``;
-        behind the camera or outside the image: the no-data row)."""
+    def pixels(b):
+        """Table row of each voxel's nearest pixel (pixel-centre convention ``u = floor(x + 0.5)``;
+        behind the camera or outside the image: the no-data row ``H * W``), ``(CH, V)`` int32."""
         z, uf, vf = project(b)
         u, v = jnp.floor(uf + 0.5), jnp.floor(vf + 0.5)
         inb = (z > 1e-6) & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
-        pix = jnp.where(inb, v * W + u, H * W).astype(jnp.int32)
-        return [table[k][pix] for k in range(P)]
+        return jnp.where(inb, v * W + u, H * W).astype(jnp.int32)
 
-    # Chunk c's slots and block corners and its pixel features come into iteration c through
-    # the loop carry (sliced / gathered in iteration c - 1): an operand computed in the same
-    # iteration would be fused into the arithmetic, and XLA:CPU emits scalar (unvectorised)
-    # code for a fusion with a dynamic slice or a gather (module docstring, "Speed").
+    def gather(pix):
+        return [table[k].at[pix].get(mode="fill", fill_value=0.0) for k in range(P)]
+
+    def sample(fe, b):
+        x, y, z = (b[:, k:k + 1] + off[None, :, k] for k in range(3))
+        return _sample(cfg, fe, x, y, z, mu, has_weight, frame_weight)
+
+    # Chunk c's slots, block corners and pixel features come into iteration c through the loop
+    # carry (sliced / gathered in iteration c - 1): an operand computed in the same iteration
+    # would be fused into the arithmetic, and XLA:CPU emits scalar (unvectorised) code for a
+    # fusion with a dynamic slice or a gather (module docstring, "Speed"). With more than one
+    # pixel feature, the pixel ids come one iteration earlier still, also through the carry: a
+    # gather fused with the projection that gives its ids recomputes that projection, in scalar
+    # code, once per feature (with the depth slope's 4 features: 4 x ~2.2 -> 4 x ~0.9 + 1.3 ms
+    # per frame, per-op 20th percentiles at load 3-7); with one feature that extra pipeline
+    # stage costs more than it saves (one more parallel loop fusion to wait for per chunk).
+    # The next chunk's features are gathered after this chunk's update (a data dependency on
+    # one of its TSDF values, which are never > 2), so fe_c is dead when fe_1 is written and
+    # the carry needs one copy fewer.
     # ``block_surface`` is read off the new TSDF alone: ``T < 1`` implies ``W > 0`` (a voxel
     # starts at ``T = 1, W = 0`` and every update that moves T adds a weight ``w > 0``), so
     # ``min(T_new) < 1`` is ``any((W_new > 0) & (T_new < 1))`` without recomputing ``W_new``
     # (that recomputation, fused into the bool reduction, cost 0.6 ms per frame, this 0.15 ms).
     # Not tried again: a ``lax.cond`` running the active-list work at a quarter of its length
-    # for small frames copied the 268 MB pool into the branch (195 ms per frame).
-    def body(c, carry):
-        pool, surface, s_c, b_c, fe_c, s_n, b_n = carry
-        rows = jnp.take(pool, s_c, axis=0, mode="clip")
-        z, uf, vf = project(b_c)
-        out = _update_channels(cfg, [rows[:, k] for k in range(F)], fe_c, z, uf, vf, mu, has_weight, frame_weight)
-        pool = pool.at[s_c].set(jnp.stack(out, axis=1), mode="drop")
-        in_band = jnp.min(out[0], axis=-1) < 1.0
-        # The next chunk's features are gathered after this chunk's update (a data dependency:
-        # + 0 * one of its TSDF values, finite in [-1, 1]), so fe_c is dead when fe_n is written
-        # and the carry needs one copy fewer.
-        fe_n = features(b_n + 0.0 * out[0][0, 0])
-        surface = surface.at[s_c].set(in_band, mode="drop")
-        return pool, surface, s_n, b_n, fe_n, chunk(slots, c + 2), corners(c + 2)
+    # for small frames copied the 268 MB pool into the branch (195 ms per frame); a four-stage
+    # pipeline that also carries each chunk's sample (``_sample``) into the update (the update
+    # fusions recompute the sample per output channel): fewer flops, but 2-3 more loop fusions
+    # per chunk, 1.2-1.36x slower for the defaults and ``track_min_distance``, 0.90x with the
+    # depth slope (CPU time per frame, old and new alternating, load 7).
+    split = P > 1
 
-    b0 = corners(0)
-    carry = (state.voxels, state.block_surface, chunk(slots, 0), b0, features(b0), chunk(slots, 1), corners(1))
+    def update(pool, surface, s_c, b_c, fe_c):
+        rows = jnp.take(pool, s_c, axis=0, mode="clip")
+        out = _update_channels(cfg, [rows[:, k] for k in range(F)], sample(fe_c, b_c))
+        pool = pool.at[s_c].set(jnp.stack(out, axis=1), mode="drop")
+        surface = surface.at[s_c].set(jnp.min(out[0], axis=-1) < 1.0, mode="drop")
+        return pool, surface, (out[0][0, 0] > 2.0).astype(jnp.int32)
+
+    def body(c, carry):
+        if split:
+            pool, surface, s_c, b_c, fe_c, s_1, b_1, pix_1, b_2 = carry
+        else:
+            pool, surface, s_c, b_c, fe_c, s_1, b_1 = carry
+        pool, surface, zero = update(pool, surface, s_c, b_c, fe_c)
+        if split:
+            return pool, surface, s_1, b_1, gather(pix_1 + zero), chunk(slots, c + 2), b_2, pixels(b_2), corners(c + 3)
+        return pool, surface, s_1, b_1, gather(pixels(b_1 + zero.astype(jnp.float32))), chunk(slots, c + 2), corners(c + 2)
+
+    b0, b1 = corners(0), corners(1)
+    if split:
+        # The first chunk's pixel ids are materialised too (see ``_materialize``; 2.4 ms per
+        # frame fused into its 4 gathers).
+        fe0 = gather(_materialize(pixels(b0), (n_active > 0).astype(jnp.int32)))
+        carry = (state.voxels, state.block_surface, chunk(slots, 0), b0, fe0, chunk(slots, 1), b1, pixels(b1),
+                 corners(2))
+    else:
+        carry = (state.voxels, state.block_surface, chunk(slots, 0), b0, gather(pixels(b0)), chunk(slots, 1), b1)
     n_chunks = (n_active + CH - 1) // CH
     pool, surface = lax.fori_loop(0, n_chunks, body, carry)[:2]
 

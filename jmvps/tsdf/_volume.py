@@ -81,10 +81,11 @@ class TsdfConfig:
             gets samples of one sign and nothing changes. Measured (GT depths, 36 views): helps
             the beetle (open shell seen from inside), costs the teapot recall; off by default.
         depth_slope: use the depth map's local slope (finite differences of neighbouring valid
-            pixels, never across a depth jump): the depth is taken at the voxel's sub-pixel
-            position (first order from its nearest pixel) instead of the nearest pixel's, and the
-            projective distance ``D - z`` is scaled by ``|n . K^-1 [u, v, 1]|`` (``n`` the local
-            unit normal), which turns it into the distance normal to the local surface plane.
+            pixels, never across a depth jump): the signed distance is the voxel's distance to
+            the tangent plane of the nearest pixel's back-projected surface (normal to the
+            surface, positive in front of it) instead of the projective ``D - z``; to first order
+            in the sub-pixel offset this is the depth at the voxel's sub-pixel position minus its
+            ``z``, scaled by ``|n . K^-1 [u, v, 1]|``.
             Without it (the default, Open3D's rule) a slanted surface fuses as a staircase of
             pixel-sized steps and its truncation band is stretched by ``1 / cos`` of the angle.
         min_cos: with ``depth_slope``, samples whose surface is seen more grazing than this
@@ -98,9 +99,12 @@ class TsdfConfig:
             sides the two sides' behind bands overlap and their edge, ``behind_voxels`` off the
             sheet, steps through 0 where no view saw a surface. One more channel in the pool
             (+50 % pool memory without attributes). Off by default: measured (``bench_tsdf.py``,
-            bunny, 512^3, 3 alternating rounds, load 6-8) 14.0 -> 18.4 ms CPU per frame for the
-            defaults (0.84 -> 1.11 of Open3D's VoxelBlockGrid), 32.9 -> 35.7 ms with the depth
-            slope and the 2-voxel behind band; peak RSS 1445 MB (defaults: 1303 MB).
+            bunny, 512^3, 3 alternating rounds, load 4.6-6.6) 13.8 -> 16.9 ms CPU per frame for
+            the defaults (0.79 -> 0.97 of Open3D's VoxelBlockGrid), 22.4 -> 25.4 ms with the depth
+            slope and the 2-voxel behind band (1.29 -> 1.46); peak RSS 1420 MB (defaults: 1343
+            MB). The filter needs the depth slope: without it (``eval_tsdf.py --no-depth-slope``,
+            2-voxel behind band, 500k samples) the beetle stays at F 0.954, Chamfer 0.162 mm
+            (recall 0.91); 0.166-0.167 mm with ``max_seen_voxels=1.5`` or without the channel.
     """
 
     resolution: int = 512

@@ -65,6 +65,29 @@ def test_depth_slope_gives_the_distance_to_a_slanted_plane():
     assert np.percentile(errors[True], 99) < 0.05  # second order in the sub-pixel offset
 
 
+def test_depth_slope_volume_does_not_depend_on_the_chunking():
+    """With several pixel features (depth slope, per-pixel weight) the chunk loop reads each chunk's
+    pixel ids two chunks ahead: chunks of 3 blocks (many iterations, the prologue and the padded
+    tail) give the volume of one 128-block chunk, whose fusion the slanted-plane test checks."""
+    normal = np.array([np.sin(0.87), 0.0, np.cos(0.87)])
+    weight = np.random.default_rng(0).uniform(0.5, 2.0, (H, W)).astype(np.float32)
+    states = {}
+    for chunk in (3, 128):
+        state = tsdf.init(BOUNDS, 64, depth_slope=True, behind_voxels=2.0, track_min_distance=True,
+                          chunk_blocks=chunk)
+        for k, eye in enumerate(([0.0, 0.0, 0.1], [0.03, 0.0, 0.09])):
+            T = look_at(eye, [0.0, 0.0, 0.0], up=(0.0, 1.0, 0.0))
+            depth = _plane_depth(T, np.zeros(3), normal)
+            state = tsdf.integrate(state, depth, depth > 0, K, T, weight=weight if k else 1.0)
+        states[chunk] = state
+    a, b = states[3], states[128]
+    n = int(b.num_blocks)
+    assert n > 40 and int(a.num_blocks) == n  # many 3-block chunks
+    np.testing.assert_array_equal(np.asarray(a.block_coords), np.asarray(b.block_coords))
+    assert float(np.min(np.asarray(b.tsdf)[:n])) < -0.5 and float(np.max(np.asarray(b.weight))) > 2.0
+    np.testing.assert_allclose(np.asarray(a.voxels), np.asarray(b.voxels), rtol=0, atol=1e-6)
+
+
 def test_min_cos_drops_grazing_samples():
     T = look_at([0.0, 0.0, 0.1], [0.0, 0.0, 0.0], up=(0.0, 1.0, 0.0))
     normal = np.array([np.sin(1.3), 0.0, np.cos(1.3)])  # ~75 degrees to the view
