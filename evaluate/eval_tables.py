@@ -17,7 +17,10 @@ Experiments (paper table / figure):
 - ``table5``: 0-3 uncontrolled external lights;
 - ``table6``: 3-8 LEDs fired;
 - ``fig6a``: fusing the refined depths vs the raw aligned priors (``refine_mode="prior_only"``);
-- ``fig6b``: smooth / square / zigzag trajectories.
+- ``fig6b``: smooth / square / zigzag trajectories;
+- ``seeds``: README's demo (the built-in sculpture, matte, the CLI's defaults) for several seeds
+  (``--seeds``; the seed draws the object, the capture's noise and the MC dropout, as
+  ``jmvps reconstruct --seed``): the spread of the headline figure.
 (Fig. 5b, the uncertainty ablation, is ``evaluate/eval_refine.py``; it is listed in RESULTS.md.)
 
 Objects: the shared meshes (``--meshes``, never used for training) and the sphere, each with a
@@ -28,12 +31,17 @@ are marked as such in RESULTS.md.
 Usage:
     python evaluate/eval_tables.py all [--quick] [--objects bunny spot ...]
     python evaluate/eval_tables.py table1 --objects sphere --views 12
+    python evaluate/eval_tables.py seeds --seeds 0 1 2 3 [--set light_iterations=1]
     python evaluate/eval_tables.py results
+
+``--set KEY=VALUE`` (repeatable) overrides a :class:`jmvps.pipeline.PipelineConfig` field in every
+reconstruction of the run (a Python literal; recorded in the table's command).
 """
 
 from __future__ import annotations
 
 import argparse
+import ast
 import dataclasses
 import glob
 import json
@@ -54,7 +62,7 @@ MESH_DIR = "/work/shared/data/meshes"
 #: material preset per object, in the spirit of DiLiGenT-MV (matte, glossy and metallic objects)
 MATERIALS = {"sphere": "matte", "stanford-bunny": "matte", "spot": "glossy", "suzanne": "glossy",
              "beetle": "glossy", "teapot": "metallic"}
-EXPERIMENTS = ("table1", "table4", "table5", "table6", "fig6a", "fig6b")
+EXPERIMENTS = ("table1", "table4", "table5", "table6", "fig6a", "fig6b", "seeds")
 
 
 def _objects(args):
@@ -62,11 +70,11 @@ def _objects(args):
     return names
 
 
-def _mesh(name, args, radius):
+def _mesh(name, args, radius, *, object_seed=0):
     from jmvps import sim
 
     if name in ("sphere", "sculpture", "blob"):
-        return sim.make_object(name, seed=0, radius=radius)
+        return sim.make_object(name, seed=object_seed, radius=radius)
     path = os.path.join(args.meshes, name + ".obj")
     if not os.path.isfile(path):
         raise SystemExit(f"{path}: no such mesh (pass --meshes DIR or a built-in name)")
@@ -86,7 +94,7 @@ def _sim_config(args, **kw):
 def _pipeline_config(args, **kw):
     from jmvps.pipeline import PipelineConfig
 
-    return PipelineConfig(tsdf_resolution=args.resolution, num_samples=args.samples, **kw)
+    return PipelineConfig(tsdf_resolution=args.resolution, num_samples=args.samples, **{**kw, **dict(args.set or {})})
 
 
 #: the last simulated capture, keyed by (object, simulator settings): runs that differ only in the
@@ -94,23 +102,23 @@ def _pipeline_config(args, **kw):
 _CAPTURE_CACHE: dict = {}
 
 
-def _capture(name, args, sim_kw):
+def _capture(name, args, sim_kw, *, object_seed=0):
     from jmvps import sim
 
-    key = (name, repr(sorted((sim_kw or {}).items())))
+    key = (name, args.seed, object_seed, repr(sorted((sim_kw or {}).items())))
     if key not in _CAPTURE_CACHE:
         _CAPTURE_CACHE.clear()
         sim_cfg = _sim_config(args, material=MATERIALS.get(name, "matte"), **(sim_kw or {}))
-        mesh = _mesh(name, args, sim_cfg.object_radius)
+        mesh = _mesh(name, args, sim_cfg.object_radius, object_seed=object_seed)
         _CAPTURE_CACHE[key] = (sim_cfg,) + sim.simulate_capture(mesh, sim_cfg, seed=args.seed, progress=False)
     return _CAPTURE_CACHE[key]
 
 
-def _reconstruct(name, args, tag, *, sim_kw=None, config_kw=None, resume_from=None):
+def _reconstruct(name, args, tag, *, sim_kw=None, config_kw=None, resume_from=None, object_seed=0):
     """One simulated capture of ``name`` reconstructed; returns the report's figures."""
     from jmvps import pipeline
 
-    sim_cfg, capture, gt = _capture(name, args, sim_kw)
+    sim_cfg, capture, gt = _capture(name, args, sim_kw, object_seed=object_seed)
     out = pathlib.Path(args.work) / f"{name}-{tag}"
     if resume_from is not None:  # same per-view stages, another end-of-capture stage
         if out.exists():
@@ -129,7 +137,10 @@ def _reconstruct(name, args, tag, *, sim_kw=None, config_kw=None, resume_from=No
                per_view_median_s=t["total"]["median"], first_view_s=t["total"]["first"], mesh_s=r["mesh_extraction_s"],
                stages_median_s={k: v["median"] for k, v in t.items() if k != "total"},
                rotation_deg=r.get("pose", {}).get("rotation_deg"), translation_mm=r.get("pose", {}).get("translation_mm"),
-               light_error_deg=r.get("lights", {}).get("direction_error_deg"), ard=r.get("depth", {}).get("ard_refined"))
+               light_error_deg=r.get("lights", {}).get("direction_error_deg"), ard=r.get("depth", {}).get("ard_refined"),
+               seed=args.seed, normal_mae_deg=r.get("normals", {}).get("mae_deg"),
+               mean_rotation_deg=r.get("pose", {}).get("mean_rotation_deg"),
+               mean_translation_mm=r.get("pose", {}).get("mean_translation_mm"))
     row["registered"] = registered_views(out)
     print(f"  {name:>15s} {tag:<18s} F {_f(row['fscore'])}  Chamfer {_f(row['chamfer_mm'])} mm  "
           f"{row['fused']}/{row['views']} fused  {wall:.0f} s", flush=True)
@@ -214,6 +225,18 @@ def run_fig6b(args):
     _ablation("fig6b", args, [(f"trajectory={t}", dict(trajectory=t), {}) for t in ("smooth", "square", "zigzag")])
 
 
+def run_seeds(args):
+    """README's demo object per seed (object, capture noise and dropout drawn from it, as the
+    CLI's ``--seed``), reconstructed with the CLI's drift correction (``--drift``)."""
+    rows = []
+    for name in args.objects or ["sculpture"]:
+        for seed in args.seeds:
+            a = argparse.Namespace(**{**vars(args), "seed": seed})
+            row, _ = _reconstruct(name, a, f"seed={seed}", config_kw=dict(drift=args.drift, seed=seed), object_seed=seed)
+            rows.append(row)
+            _save("seeds", rows, args)
+
+
 # ---------------------------------------------------------------------------------- RESULTS.md
 def _table(headers, rows):
     lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
@@ -274,6 +297,18 @@ def write_results(args=None):
                           [[r["object"], r[key], _f(r["fscore"]), _f(r["chamfer_mm"]), f"{r['fused']}/{r['views']}",
                             _f(r["light_error_deg"], 2), _f(r["ard"], 4)] for r in d["rows"]])
             lines += _section(title, d, body)
+    d = load("seeds")
+    if d:
+        rows = d["rows"]
+        body = _table(["object", "seed", "F-score", "precision", "recall", "Chamfer (mm)", "depth ARD", "normal MAE (deg)",
+                       "mean rotation (deg)", "registered", "median per view (s)", "whole run (s)"],
+                      [[r["object"], r["seed"], _f(r["fscore"]), _f(r["precision"]), _f(r["recall"]), _f(r["chamfer_mm"]),
+                        _f(r["ard"], 4), _f(r.get("normal_mae_deg"), 2), _f(r.get("mean_rotation_deg"), 2),
+                        f"{r['registered']}/{r['views'] - 1}", _f(r["per_view_median_s"], 2), _f(r["wall_s"], 0)] for r in rows])
+        fs = [r["fscore"] for r in rows if r["fscore"] is not None]
+        if fs:
+            body += ["", f"F-score over the {len(fs)} runs: min {min(fs):.3f}, median {float(np.median(fs)):.3f}, max {max(fs):.3f}."]
+        lines += _section("Seeds — README's demo object (the headline figure's spread)", d, body)
     missing = [n for n in EXPERIMENTS if load(n) is None]
     if missing:
         lines += ["## Not run yet", "", "Pipeline experiments without results: " + ", ".join(f"`{n}`" for n in missing)
@@ -292,6 +327,21 @@ def write_results(args=None):
     print(f"wrote {RESULTS_MD}")
 
 
+def _setting(text):
+    """``KEY=VALUE`` -> ``(key, value)`` for ``--set``, the value a Python literal (a bare word is
+    a string); the key must be a :class:`jmvps.pipeline.PipelineConfig` field."""
+    from jmvps.pipeline import PipelineConfig
+
+    key, sep, value = text.partition("=")
+    fields = {f.name for f in dataclasses.fields(PipelineConfig)}
+    if not sep or key not in fields:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected KEY=VALUE with KEY one of {', '.join(sorted(fields))}")
+    try:
+        return key, ast.literal_eval(value)
+    except (ValueError, SyntaxError):
+        return key, value
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("experiment", choices=EXPERIMENTS + ("all", "results"))
@@ -303,6 +353,9 @@ def main(argv=None):
     ap.add_argument("--samples", type=int, default=10, help="MC-dropout samples")
     ap.add_argument("--drift", default="global", help="drift correction of the ablations (default: the CLI's)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3], help="seeds of the seeds experiment")
+    ap.add_argument("--set", action="append", type=_setting, metavar="KEY=VALUE",
+                    help="override a PipelineConfig field in every reconstruction (a Python literal)")
     ap.add_argument("--quick", action="store_true", help="8 views, 128² px, TSDF 192, S = 4 (a machinery check)")
     ap.add_argument("--work", default="/tmp/jmvps_eval_tables", help="folder for the reconstructions")
     ap.add_argument("--progress", action="store_true")
