@@ -4,7 +4,8 @@ view after compilation; whole 36-view object <= 30 s including compilation).
 Simulates the built-in default capture (``jmvps simulate`` defaults: sculpture, 250x250, 8 LEDs,
 smooth path) or reads ``--capture``, and runs :class:`jmvps.pipeline.Session` with the default
 :class:`jmvps.pipeline.PipelineConfig` over the first ``--views`` stops, then optionally the
-end-of-capture correction and the mesh (``--finish``). Prints per stage the first view (which
+end-of-capture correction and the mesh (``--finish``, with its sub-steps: see
+:meth:`jmvps.pipeline.Session.finish`'s ``timings``). Prints per stage the first view (which
 compiles), the second (first registration, compiles the tracking path) and the median / minimum
 of the later views, the XLA compilations per view (:class:`jmvps.pipeline.CompileCounter`), and the
 process CPU time per view; with the load average before and after (the CPU may be shared).
@@ -23,6 +24,7 @@ persistent compilation cache, which it turns on in a temporary folder unless
 second are stored there): run twice with the same DIR to time the first view with a warm cache.
 
 Usage:
+    python benchmarks/bench_pipeline.py --finish-from RUN_DIR   # e.g. the README demo's --out folder
     python benchmarks/bench_pipeline.py [--views 8] [--capture DIR] [--finish] [--mode session|step|both]
                                         [--engine auto|step|stages] [--profile [--profile-depth 2]]
                                         [--compilation-cache DIR]
@@ -44,6 +46,9 @@ import numpy as np
 
 OUT = pathlib.Path(__file__).parent / "results" / "bench_pipeline.json"
 STAGES = ("lights", "depth_prior", "normals", "refine", "register", "fusion", "drift")
+#: sub-steps of Session.finish (its ``timings``): pose graph (pairwise ICP + solve), the model
+#: rounds' re-integrations and render + ICP of every view, the final volume, marching cubes
+FINISH_STEPS = ("pose_graph", "model_fuse", "model_register", "reintegrate", "mesh")
 
 
 def main(argv=None) -> int:
@@ -51,6 +56,9 @@ def main(argv=None) -> int:
     ap.add_argument("--views", type=int, default=8, help="stops to process (default 8)")
     ap.add_argument("--capture", default=None, help="capture folder (default: simulate the built-in object)")
     ap.add_argument("--finish", action="store_true", help="also time the end-of-capture correction and the mesh")
+    ap.add_argument("--finish-from", metavar="RUN_DIR", default=None,
+                    help="time only Session.finish, replayed from a reconstruction's RUN_DIR/checkpoint (capture: "
+                         "--capture or RUN_DIR/capture; compiled programs dropped after the resume, as in a run)")
     ap.add_argument("--mode", choices=("session", "step", "both"), default="session",
                     help="time the Session (stage breakdown), the jitted jmvps.step, or both")
     ap.add_argument("--engine", choices=("auto", "step", "stages"), default="auto",
@@ -72,6 +80,8 @@ def main(argv=None) -> int:
 
     from jmvps import io, pipeline, sim
 
+    if args.finish_from:
+        return _bench_finish_from(args)
     load0 = os.getloadavg()
     if args.capture is None:
         cfg = dataclasses.replace(sim.SimConfig(), num_stops=args.views)
@@ -100,11 +110,13 @@ def main(argv=None) -> int:
                          stages={k: float(v) for k, v in r.timings.items() if k not in ("compiles", "compile_s")}))
         print(f"view {v.name}: {rows[-1]['wall_s']:.2f} s (cpu {rows[-1]['cpu_s']:.2f} s), "
               f"{rows[-1]['compiles']} compilations ({rows[-1]['compile_s']:.1f} s), code {r.code}", flush=True)
-    finish_s = None
+    finish_s = finish_steps = None
     if args.finish:
-        t0 = time.perf_counter()
-        session.finish()
+        t0, c0 = time.perf_counter(), time.process_time()
+        finish_steps = {}
+        session.finish(timings=finish_steps)
         finish_s = time.perf_counter() - t0
+        finish_steps["cpu_s"] = time.process_time() - c0
     total_s = time.perf_counter() - t_start
     load1 = os.getloadavg()
 
@@ -125,13 +137,55 @@ def main(argv=None) -> int:
     comp_later = [r["compiles"] for r in later]
     print(f"\nlater views: median CPU {cpu_later:.2f} s per view, compilations {comp_later}")
     if finish_s is not None:
-        print(f"end of capture (correction + mesh): {finish_s:.1f} s")
+        _print_finish(finish_s, finish_steps)
     print(f"whole run ({len(rows)} views{' + finish' if finish_s is not None else ''}, incl. compilation and model "
           f"loading): {total_s:.1f} s; load average {load0[0]:.2f} -> {load1[0]:.2f} on {os.cpu_count()} CPUs")
-    out = dict(views=rows, summary=summary, cpu_median_later_s=cpu_later, finish_s=finish_s, total_s=total_s,
+    out = dict(views=rows, summary=summary, cpu_median_later_s=cpu_later, finish_s=finish_s, finish_steps=finish_steps, total_s=total_s,
                load_before=load0, load_after=load1, cpus=os.cpu_count(), machine=platform.processor() or platform.machine(),
                image_size=list(cap.image_size), config=config.to_dict(), step=step_out)
     _write(args.out, out)
+    return 0
+
+
+def _print_finish(finish_s, steps):
+    print(f"end of capture (correction + mesh): {finish_s:.1f} s (CPU {steps['cpu_s']:.1f} s); "
+          f"{int(steps.get('compiles', 0))} compilations ({steps.get('compile_s', 0.0):.1f} s)")
+    for k in FINISH_STEPS:
+        if k in steps:
+            print(f"  {k:<15} {steps[k]:7.2f} s")
+
+
+def _bench_finish_from(args) -> int:
+    """``Session.finish`` alone on a stored run: resume its checkpoint (which re-integrates the
+    views), drop every compiled program (``jax.clear_caches``: a run's end stage compiles its own,
+    the per-view step being one program), then time ``finish`` (cold) and once more (warm)."""
+    import jax
+
+    from jmvps import io, pipeline
+
+    run = pathlib.Path(args.finish_from)
+    cap_dir = pathlib.Path(args.capture) if args.capture else run / "capture"
+    man = io.read_manifest(cap_dir)
+    config = pipeline.PipelineConfig()
+    if json.loads((run / "checkpoint" / "session.json").read_text())["config"] != config.to_dict():
+        print("warning: the run's PipelineConfig is not the default one; finish runs with the default")
+    out = dict(run=str(run), load_before=os.getloadavg(), cpus=os.cpu_count())
+    for rep in ("cold", "warm"):
+        session = pipeline.Session.resume(run / "checkpoint", man.K, man.image_size, config, pipeline.Models(),
+                                          led_positions=man.led_positions)
+        session.checkpoint_dir = None  # (finish writes nothing; keep the run's checkpoint untouched)
+        if rep == "cold":
+            jax.clear_caches()
+        steps = {}
+        t0, c0 = time.perf_counter(), time.process_time()
+        session.finish(timings=steps)
+        finish_s = time.perf_counter() - t0
+        steps["cpu_s"] = time.process_time() - c0
+        print(f"[{rep}] ", end="")
+        _print_finish(finish_s, steps)
+        out[rep] = dict(finish_s=finish_s, steps=steps, load=os.getloadavg())
+    print(f"load average {out['load_before'][0]:.2f} -> {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
+    _write(args.out, dict(finish_from=out))
     return 0
 
 

@@ -57,7 +57,7 @@ def evaluate_mesh(mesh, gt_mesh, *, gt_views=None, K=None, tau_mm=0.5, num_sampl
 
 
 def write_outputs(out: Path, session, mesh, gt, gt_by_name, skipped, *, wall_time, mesh_time, write_views=True,
-                  metric_samples: int = 200_000, nominal_by_name=None) -> dict:
+                  metric_samples: int = 200_000, nominal_by_name=None, end_stage=None) -> dict:
     from .. import metrics
 
     out = Path(out)
@@ -85,6 +85,8 @@ def write_outputs(out: Path, session, mesh, gt, gt_by_name, skipped, *, wall_tim
         config=session.config.to_dict(), wall_time_s=wall_time, mesh_extraction_s=mesh_time,
         mesh=dict(vertices=int(len(mesh.vertices)), faces=int(len(mesh.faces))),
     )
+    if end_stage:  # Session.finish's sub-steps (seconds; compiles)
+        report["end_stage_s"] = {k: float(v) for k, v in end_stage.items()}
     # timing breakdown per stage (paper Fig. 5a): median over the views after the first
     # (the first includes compilation)
     tim = {s: [r.timings.get(s, 0.0) for r in results] for s in STAGES if any(s in r.timings for r in results)}
@@ -187,6 +189,11 @@ def _markdown(r: dict) -> str:
     if r["skipped_views"]:
         lines.append(f"- skipped (unreadable): {', '.join(v['name'] for v in r['skipped_views'])}")
     lines.append(f"- wall time: {r['wall_time_s']:.1f} s (mesh extraction {r['mesh_extraction_s']:.2f} s)")
+    if r.get("end_stage_s"):
+        e = r["end_stage_s"]
+        parts = [f"{k} {e[k]:.2f} s" for k in ("pose_graph", "model_fuse", "model_register", "reintegrate", "mesh") if k in e]
+        lines.append(f"- end of capture: {', '.join(parts)}; {int(e.get('compiles', 0))} XLA compilations "
+                     f"({e.get('compile_s', 0.0):.1f} s)")
     lines.append(f"- mesh: {r['mesh']['vertices']} vertices, {r['mesh']['faces']} faces")
     if "mesh_metrics" in r:
         m = r["mesh_metrics"]

@@ -118,14 +118,15 @@ def reconstruct(capture, out_dir, *, config: PipelineConfig = PipelineConfig(), 
                                     [r.code for r in session.results], [r.name for r in session.results], skipped, {}, session)
 
     t_mesh = time.perf_counter()
-    mesh = session.finish()
+    end_stage: dict = {}
+    mesh = session.finish(timings=end_stage)
     t_mesh = time.perf_counter() - t_mesh
     poses = np.stack([r.T_world_cam for r in session.results])
     from ._report import write_outputs
 
     report = write_outputs(out, session, mesh, gt, gt_by_name, skipped,
                            wall_time=time.perf_counter() - t_start, mesh_time=t_mesh, write_views=write_views,
-                           metric_samples=metric_samples, nominal_by_name=nominal_by_name)
+                           metric_samples=metric_samples, nominal_by_name=nominal_by_name, end_stage=end_stage)
     return ReconstructionResult(mesh, poses, [r.code for r in session.results], [r.name for r in session.results],
                                 skipped, report, session)
 

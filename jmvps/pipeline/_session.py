@@ -55,7 +55,7 @@ from ..io import CaptureView, ViewGroundTruth
 from ._compiles import CompileCounter
 from ._config import PipelineConfig
 from ._models import Models
-from . import _step
+from . import _finish, _step
 from ._light_scale import light_depth_scale_jit
 
 __all__ = ["ViewResult", "Session", "InvalidViewError"]
@@ -590,10 +590,23 @@ class Session:
         return np.asarray(refine.shadow_edge_islands(jnp.asarray(images, jnp.float32), jnp.asarray(mask),
                                                      jnp.asarray(P, jnp.float32), jnp.asarray(self.K, jnp.float32)))
 
-    def _init_volume(self, depth, mask, T):
+    def _init_volume(self, depth, mask, T, *, reuse=None, like=None):
+        """An empty volume around the view ``(depth, mask, T)`` (``tsdf.init``).
+
+        ``reuse``: a volume no longer needed, with this session's TSDF settings: its buffers are
+        donated and refilled (:func:`jmvps.pipeline._finish.refill_volume`); ``like``: a volume
+        with those settings that stays as it is, giving the shapes of one compiled fill into new
+        buffers. Both give ``tsdf.init``'s volume bit for bit, in about 0.1 s instead of 0.35-1.4 s
+        (the demo's 403 MB pool, load 3)."""
         cfg = self.config
         bounds = tsdf.bounds_from_depth(depth, mask, self.K, T, depth_extent=2.0 * cfg.object_radius)
-        return tsdf.init(bounds, cfg.tsdf_resolution, truncation_voxels=cfg.tsdf_truncation_voxels, fuse_normals=True)
+        settings = dict(truncation_voxels=cfg.tsdf_truncation_voxels, fuse_normals=True)
+        tcfg = tsdf.TsdfConfig(resolution=cfg.tsdf_resolution, **settings)
+        if reuse is not None and reuse.config == tcfg:
+            return _finish.refill_volume(reuse, bounds)
+        if like is not None and like.config == tcfg:
+            return _finish.fresh_volume(bounds, tcfg, like)
+        return tsdf.init(bounds, cfg.tsdf_resolution, **settings)
 
     def _integrate(self, volume, depth, mask, T, normals):
         return _block(tsdf.integrate(volume, jnp.asarray(depth), jnp.asarray(mask), self.K,
@@ -623,12 +636,20 @@ class Session:
             self._prev["T_world_cam"] = Tn[good[-1]]
 
     # ------------------------------------------------------------------ end
-    def finish(self, *, drift: Optional[str] = None):
+    def finish(self, *, drift: Optional[str] = None, timings: Optional[dict] = None, precompile: bool = False):
         """Final drift correction, re-integration with the corrected poses, and marching cubes.
 
         Args:
             drift: overrides ``config.drift``; ``"global"`` and ``"incremental+global"`` run the
                 MVR-like correction (:meth:`global_correction`) before meshing.
+            timings: optional dict that receives wall seconds per sub-step (``pose_graph``:
+                pairwise ICP and solve; ``model_fuse`` / ``model_register``: the model rounds'
+                re-integrations and their render + ICP of every view; ``reintegrate``: the final
+                volume; ``mesh``: marching cubes), ``compiles`` and ``compile_s`` (XLA
+                compilations during ``finish``, those of the background thread included).
+            precompile: compile the model rounds' programs and the pose-graph solve in background
+                threads while the pairs register (:meth:`global_correction`); off by default: no
+                gain measured on the 2-CPU machine (:mod:`jmvps.pipeline._finish`).
 
         Returns:
             ``trimesh.Trimesh`` in world metres with vertex normals.
@@ -639,14 +660,21 @@ class Session:
         drift = self.config.drift if drift is None else drift
         if self.volume is None:
             raise RuntimeError("no view was fused; nothing to mesh")
-        volume = self.volume
-        if drift in ("global", "incremental+global"):
-            volume = self.global_correction()
-        elif drift == "incremental":
-            volume = self.reintegrate([r.T_world_cam for r in self.results if r.fused])
-        return tsdf.extract_mesh(volume)
+        timings = {} if timings is None else timings
+        with CompileCounter() as cc:
+            volume = self.volume
+            if drift in ("global", "incremental+global"):
+                volume = self.global_correction(timings=timings, precompile=precompile)
+            elif drift == "incremental":
+                with _finish.stopwatch(timings, "reintegrate"):
+                    volume = self.reintegrate([r.T_world_cam for r in self.results if r.fused])
+            with _finish.stopwatch(timings, "mesh"):
+                mesh = tsdf.extract_mesh(volume)
+        timings["compiles"], timings["compile_s"] = float(cc.count), cc.seconds
+        return mesh
 
-    def global_correction(self, *, model_rounds: Optional[int] = None):
+    def global_correction(self, *, model_rounds: Optional[int] = None, timings: Optional[dict] = None,
+                          precompile: bool = False):
         """MVR-like offline correction of every fused view's pose, then the re-integrated volume.
 
         1. a pose graph over all overlapping pairs of registered views (temporal neighbours and loop
@@ -659,11 +687,17 @@ class Session:
         The corrected poses replace ``results[i].T_world_cam``. With ``poses="ground_truth"`` or
         fewer than 3 fused views nothing changes (the volume is still re-integrated).
 
+        ``timings``, ``precompile``: as :meth:`finish`'s (with ``precompile`` the rounds' programs
+        compile in a background thread during step 1). Each re-integration refills the previous
+        round's volume (:mod:`jmvps.pipeline._finish`). Neither changes a bit of the result.
+
         Returns:
             the :class:`jmvps.tsdf.TsdfVolume` with every fused view at its corrected pose.
         """
+        clock = lambda key: _finish.stopwatch(timings, key)  # noqa: E731
         rounds = self.config.model_rounds if model_rounds is None else int(model_rounds)
         fused = [r for r in self.results if r.fused]
+        volume = None  # the last round's model, refilled by the next re-integration
         if len(fused) > 2 and self.config.poses == "estimate":
             T = np.stack([r.T_world_cam for r in self.results])
             # views fused at the odometry (registration failed) stay out of the pose graph: their
@@ -674,13 +708,20 @@ class Session:
             depths = np.stack([r.depth for r in self.results])
             normals = np.stack([r.normals for r in self.results])
             cfg = posegraph.SequenceConfig(tracker=self.config.tracker)
-            Tn, _, _ = posegraph.global_refinement(depths, self.K, T, codes=codes, normals=normals, config=cfg)
-            self.results = [r._replace(T_world_cam=np.asarray(Tn[i])) for i, r in enumerate(self.results)]
             icp = dataclasses.replace(self.config.tracker.icp, estimate_scale=False)
+            # optionally, the model rounds' programs and the pose-graph solve compile in background
+            # threads while the pairs are registered (module docstring of _finish)
+            jobs = self._round_programs(icp) if precompile and rounds > 0 else []
+            with clock("pose_graph"), _finish.Precompiler(jobs):
+                Tn, _, _ = posegraph.global_refinement(depths, self.K, T, codes=codes, normals=normals, config=cfg,
+                                                       precompile=precompile)
+            self.results = [r._replace(T_world_cam=np.asarray(Tn[i])) for i, r in enumerate(self.results)]
             gauge = fused[0].index
             for _ in range(rounds):
-                volume = self.reintegrate([r.T_world_cam for r in self.results if r.fused])
+                with clock("model_fuse"):
+                    volume = self.reintegrate([r.T_world_cam for r in self.results if r.fused], reuse=volume)
                 new = []
+                t_register = time.perf_counter()
                 for r in self.results:
                     if not r.fused or r.index == gauge:
                         new.append(r)
@@ -692,7 +733,28 @@ class Session:
                     ok = int(res.code) == _SUCCESS and np.all(np.isfinite(np.asarray(res.T_world_cam)))
                     new.append(r._replace(T_world_cam=np.asarray(res.T_world_cam, np.float64)) if ok else r)
                 self.results = new
-        return self.reintegrate([r.T_world_cam for r in self.results if r.fused])
+                if timings is not None:
+                    timings["model_register"] = timings.get("model_register", 0.0) + time.perf_counter() - t_register
+        with clock("reintegrate"):
+            return self.reintegrate([r.T_world_cam for r in self.results if r.fused], reuse=volume)
+
+    def _round_programs(self, icp):
+        """Jobs for :class:`jmvps.pipeline._finish.Precompiler`: compile the programs of
+        :meth:`global_correction`'s model rounds (integration, model rendering, ICP with live
+        normals) for the arguments they will get, ahead of their first call."""
+        r = next(r for r in self.results if r.fused)
+        K, T = self.K, np.eye(4, dtype=np.float32)
+        depth, normals = np.zeros_like(r.depth, np.float32), np.zeros_like(r.normals, np.float32)
+        jobs = []
+        lower_integrate = getattr(getattr(tsdf, "_integrate", None), "_integrate_jit", None)
+        if lower_integrate is not None:  # tsdf.integrate's own program (the wrapper checks on the host)
+            jobs.append(lambda: lower_integrate.lower(self.volume, jnp.asarray(depth), jnp.asarray(depth > 0), jnp.asarray(K),
+                                                      jnp.asarray(T), jnp.asarray(1.0, jnp.float32), jnp.asarray(normals),
+                                                      None).compile())
+        jobs.append(lambda: tsdf.render.lower(self.volume, K, T, self.image_size).compile())
+        jobs.append(lambda: register.track.lower(depth, K, self._model_reference(depth, normals, T), T, config=icp,
+                                                 normals=normals).compile())
+        return jobs
 
     def _model_reference(self, model_depth, model_normals, T):
         """ICP reference from the model rendered at ``T`` (non-finite depth = no surface)."""
@@ -700,10 +762,13 @@ class Session:
                                        self.K, np.asarray(T, np.float32),
                                        None if model_normals is None else np.asarray(model_normals, np.float32))
 
-    def reintegrate(self, poses):
-        """A fresh volume with every fused view integrated at ``poses`` (same bounds)."""
+    def reintegrate(self, poses, *, reuse=None):
+        """A fresh volume with every fused view integrated at ``poses`` (same bounds).
+
+        ``reuse``: a volume no longer needed (its buffers are refilled; see :meth:`_init_volume`)."""
         fused = [r for r in self.results if r.fused]
-        volume = self._init_volume(fused[0].depth, fused[0].depth > 0, self.integration_poses[0])
+        volume = self._init_volume(fused[0].depth, fused[0].depth > 0, self.integration_poses[0], reuse=reuse,
+                                   like=self.volume)
         for r, T in zip(fused, poses):
             volume = self._integrate(volume, r.depth, r.depth > 0, np.asarray(T), r.normals)
         return volume

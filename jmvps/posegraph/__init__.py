@@ -10,6 +10,8 @@ from ._graph import (
     isotropic_sqrt_information,
     make_edges,
     optimize_pose_graph,
+    pad_edges,
+    precompile_optimize,
 )
 from ._pairs import PairConfig, pairwise_constraints, select_pairs
 from ._sequence import SequenceConfig, SequenceResult, concat_edges, global_refinement, track_sequence
@@ -28,7 +30,9 @@ __all__ = [
     "isotropic_sqrt_information",
     "make_edges",
     "optimize_pose_graph",
+    "pad_edges",
     "pairwise_constraints",
+    "precompile_optimize",
     "select_pairs",
     "track_sequence",
 ]

@@ -47,6 +47,8 @@ __all__ = [
     "edge_residuals",
     "optimize_pose_graph",
     "incremental_pose_graph",
+    "pad_edges",
+    "precompile_optimize",
 ]
 
 
@@ -245,7 +247,47 @@ def _solve(T0, free_index, edges, config: PoseGraphConfig):
 _solve_jit = jax.jit(_solve, static_argnames=("config",))
 
 
-def optimize_pose_graph(T_world_cam, edges: PoseGraphEdges, *, fixed=(0,), config: PoseGraphConfig = PoseGraphConfig()) -> PoseGraphResult:
+def pad_edges(edges: PoseGraphEdges, size: int) -> PoseGraphEdges:
+    """``edges`` followed by unused ones (``i = j = 0``, identity, zero information: residual and
+    Jacobian rows exactly 0) up to ``size`` edges (host numpy; ``size >= len(edges.i)``)."""
+    n = len(np.asarray(edges.i))
+    if size < n:
+        raise ValueError(f"cannot pad {n} edges to {size}")
+    m = size - n
+    cat = lambda a, b: np.concatenate([np.asarray(a), b.astype(np.asarray(a).dtype)])  # noqa: E731
+    return PoseGraphEdges(cat(edges.i, np.zeros(m, np.int32)), cat(edges.j, np.zeros(m, np.int32)),
+                          cat(edges.T_i_j, np.tile(np.eye(4), (m, 1, 1))), cat(edges.sqrt_information, np.zeros((m, 6, 6))))
+
+
+def _to_device(a):
+    return a if isinstance(a, jax.Array) else jax.device_put(np.asarray(a))
+
+
+def _free_index(n: int, fixed) -> np.ndarray:
+    is_fixed = np.zeros(n, bool)
+    is_fixed[list(fixed)] = True
+    return np.nonzero(~is_fixed)[0].astype(np.int32)
+
+
+def precompile_optimize(num_poses: int, num_edges: int, *, fixed=(0,), config: PoseGraphConfig = PoseGraphConfig()) -> None:
+    """Compiles the programs :func:`optimize_pose_graph` runs for ``num_poses`` poses (given as a
+    float64 host array, as :func:`jmvps.posegraph.global_refinement` does) and ``num_edges``
+    edges, so that the call finds them compiled (``jax.jit(...).lower(...).compile()`` fills the
+    cache the call reads); e.g. in a thread while the pairwise registrations run (the solve of
+    the demo's 36 views compiled in 2.7 s, load 3)."""
+    dtype = jax.device_put(np.zeros((), np.float64)).dtype  # what optimize_pose_graph makes of float64 poses
+    sd = jax.ShapeDtypeStruct
+    T0 = sd((num_poses, 4, 4), dtype)
+    edges = PoseGraphEdges(sd((num_edges,), jnp.int32), sd((num_edges,), jnp.int32), sd((num_edges, 4, 4), dtype),
+                           sd((num_edges, 6, 6), dtype))
+    _cost.lower(T0, edges).compile()
+    n_free = len(_free_index(num_poses, fixed))
+    if n_free and num_edges:
+        _solve_jit.lower(T0, sd((n_free,), jnp.int32), edges, config).compile()
+
+
+def optimize_pose_graph(T_world_cam, edges: PoseGraphEdges, *, fixed=(0,), config: PoseGraphConfig = PoseGraphConfig(),
+                        num_edges: int | None = None) -> PoseGraphResult:
     """Global pose-graph optimisation (MVR-like): all poses free except ``fixed``.
 
     Args:
@@ -253,21 +295,27 @@ def optimize_pose_graph(T_world_cam, edges: PoseGraphEdges, *, fixed=(0,), confi
         edges: :class:`PoseGraphEdges` with indices in ``[0, N)``.
         fixed: indices of poses held fixed (gauge; default the first).
         config: :class:`PoseGraphConfig`.
+        num_edges: pad the edges to this count with unused ones (:func:`pad_edges`), so that the
+            compiled solve depends on it rather than on how many registrations succeeded (e.g.
+            the number of candidate pairs, known before they are registered). The poses are
+            those without padding up to float rounding.
 
     Returns:
         :class:`PoseGraphResult`; poses are never NaN (the input comes back if the solve breaks).
     """
-    T0 = jnp.asarray(T_world_cam)
+    if num_edges is not None and len(np.asarray(edges.i)):
+        edges = pad_edges(edges, int(num_edges))
+    # jax.device_put, not jnp.asarray: jax 0.10 stages a host array through a small jitted copy
+    # compiled per shape (see incremental_pose_graph); the values are the same
+    T0 = _to_device(T_world_cam)
     if T0.ndim != 3 or T0.shape[1:] != (4, 4):
         raise ValueError(f"T_world_cam must have shape (N, 4, 4), got {T0.shape}")
     n = T0.shape[0]
     idx = np.concatenate([np.asarray(edges.i), np.asarray(edges.j)])
     if idx.size and (idx.min() < 0 or idx.max() >= n):
         raise ValueError(f"edge indices must lie in [0, {n}), got range [{idx.min()}, {idx.max()}]")
-    is_fixed = np.zeros(n, bool)
-    is_fixed[list(fixed)] = True
-    free_index = jnp.asarray(np.nonzero(~is_fixed)[0], jnp.int32)
-    edges = PoseGraphEdges(*(jnp.asarray(a) for a in edges))
+    free_index = jax.device_put(_free_index(n, fixed))
+    edges = PoseGraphEdges(*(_to_device(a) for a in edges))
     edges = edges._replace(T_i_j=edges.T_i_j.astype(T0.dtype), sqrt_information=edges.sqrt_information.astype(T0.dtype))
     c0 = _cost(T0, edges)
     if free_index.shape[0] == 0 or edges.i.shape[0] == 0:

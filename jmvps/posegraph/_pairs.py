@@ -44,6 +44,9 @@ class PairConfig:
             64-px sphere capture with degeneracy-aware ICP: the incremental graph rotated views
             by up to 7 deg, the global graph by 2.7-3.7 deg (a pose prior at 10x the odometry
             precision still 0.7-1.7 deg); dropping the pairs leaves the tracked poses.
+        live_normals: also pass view ``j``'s normals to the ICP as live normals (its normal gate
+            and degeneracy test, as the pipeline's model rounds do); off by default. With ``icp``
+            equal to those rounds' settings the pairs then reuse their compiled program.
     """
 
     neighbours: int = 2
@@ -54,6 +57,7 @@ class PairConfig:
     sigma: float = 1e-4
     max_information_points: int = 1000
     max_degenerate_dims: int = 0
+    live_normals: bool = False
 
 
 def select_pairs(T_world_cam, *, config: PairConfig = PairConfig()) -> np.ndarray:
@@ -105,7 +109,8 @@ def pairwise_constraints(depths, K, T_world_cam, pairs, *, normals=None, config:
     ii, jj, Ts, Ls, codes = [], [], [], [], []
     for i, j in np.asarray(pairs).reshape(-1, 2):
         ref = make_reference(depths[i], K32, T[i].astype(np.float32), None if normals is None else np.asarray(normals[i], np.float32))
-        res = track(depths[j], K32, ref, T[j].astype(np.float32), config=config.icp)
+        live = None if normals is None or not config.live_normals else np.asarray(normals[j], np.float32)
+        res = track(depths[j], K32, ref, T[j].astype(np.float32), config=config.icp, normals=live)
         code = int(res.code)
         if code == int(RegistrationCode.SUCCESS) and int(res.degenerate_dims) > config.max_degenerate_dims:
             code = int(RegistrationCode.DEGENERATE)

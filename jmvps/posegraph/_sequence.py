@@ -12,13 +12,15 @@ never used as a reference.
 from __future__ import annotations
 
 import dataclasses
+import threading
 from typing import NamedTuple, Optional
 
 import numpy as np
 
 from jmvps.register import RegistrationCode, TrackerConfig, make_reference, register_view
 
-from ._graph import PoseGraphConfig, PoseGraphEdges, incremental_pose_graph, make_edges, optimize_pose_graph
+from ._graph import (PoseGraphConfig, PoseGraphEdges, incremental_pose_graph, make_edges, optimize_pose_graph,
+                     precompile_optimize)
 from ._pairs import PairConfig, pairwise_constraints, select_pairs
 
 __all__ = ["SequenceConfig", "SequenceResult", "concat_edges", "track_sequence", "global_refinement"]
@@ -138,7 +140,8 @@ def track_sequence(
     return SequenceResult(T, codes, sources, edges)
 
 
-def global_refinement(depths, K, T_world_cam, *, codes=None, normals=None, config: SequenceConfig = SequenceConfig()):
+def global_refinement(depths, K, T_world_cam, *, codes=None, normals=None, config: SequenceConfig = SequenceConfig(),
+                      precompile: bool = False):
     """Offline multi-view correction (MVR-like, Pulli 1999): all overlapping pairs, one global solve.
 
     Args:
@@ -148,6 +151,9 @@ def global_refinement(depths, K, T_world_cam, *, codes=None, normals=None, confi
         codes: optional ``(N,)`` tracking codes; failed views are left out of the pairs.
         normals: optional ``(N, H, W, 3)`` normals.
         config: :class:`SequenceConfig`.
+        precompile: compile the solve in a background thread while the pairs are registered
+            (:func:`jmvps.posegraph.precompile_optimize`; worth it with a spare CPU core). The
+            edges are padded to one per candidate pair either way, so the poses do not depend on it.
 
     Returns:
         ``(T_world_cam, edges, result)``: ``(N, 4, 4)`` corrected poses (view 0 fixed), the
@@ -156,6 +162,26 @@ def global_refinement(depths, K, T_world_cam, *, codes=None, normals=None, confi
     T = np.asarray(T_world_cam, np.float64)
     good = np.arange(len(T)) if codes is None else np.nonzero(np.asarray(codes) == int(RegistrationCode.SUCCESS))[0]
     pairs = good[select_pairs(T[good], config=config.pairs)]
-    edges, _ = pairwise_constraints(depths, K, T, pairs, normals=normals, config=config.pairs)
-    res = optimize_pose_graph(T, edges, fixed=(0,), config=config.graph)
+    # the solve is compiled for one edge per candidate pair (failed pairs padded with unused
+    # edges), with `precompile` in a thread while the pairs are registered (2.7 s of the demo's
+    # end stage, load 3)
+    warm = None
+    if precompile:
+        warm = threading.Thread(target=_quietly, args=(precompile_optimize, len(T), len(pairs)),
+                                kwargs=dict(fixed=(0,), config=config.graph), daemon=True)
+        warm.start()
+    try:
+        edges, _ = pairwise_constraints(depths, K, T, pairs, normals=normals, config=config.pairs)
+    finally:
+        if warm is not None:
+            warm.join()
+    res = optimize_pose_graph(T, edges, fixed=(0,), config=config.graph, num_edges=len(pairs))
     return np.asarray(res.T_world_cam, np.float64), edges, res
+
+
+def _quietly(fn, *args, **kwargs):
+    """``fn(*args, **kwargs)``, errors ignored (a warm-up that fails only costs the compile later)."""
+    try:
+        fn(*args, **kwargs)
+    except Exception:  # noqa: BLE001
+        pass

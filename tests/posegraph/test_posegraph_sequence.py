@@ -70,6 +70,10 @@ def test_tracking_and_global_refinement(sequence):
     e_mvr = pose_errors(T_mvr, gt, mode="none")
     assert e_mvr.translation.max() <= e_trk.translation.max() and e_mvr.rotation.max() <= e_trk.rotation.max()
     np.testing.assert_allclose(T_mvr[0], out.T_world_cam[0], atol=1e-6)
+    # compiling the solve in a background thread while the pairs register changes nothing
+    T_pre, edges_pre, _ = global_refinement(depths, K, out.T_world_cam, codes=out.codes, config=cfg, precompile=True)
+    np.testing.assert_array_equal(T_pre, T_mvr)
+    np.testing.assert_array_equal(edges_pre.i, edges.i)
 
 
 def test_failed_view_is_reported_and_skipped(sequence):
@@ -98,3 +102,12 @@ def test_pairwise_constraints_measure_relative_poses(sequence):
         assert np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1))) < 0.25
     L = np.asarray(edges.sqrt_information)
     assert np.all(np.isfinite(L)) and np.all(np.abs(np.tril(L[0], -1)) < 1e-12 * np.abs(L[0]).max())
+    # with live normals (the pipeline's model rounds pass photometric ones; here from the depth)
+    from jmvps.geometry import depth_to_normals
+
+    normals = np.stack([np.asarray(depth_to_normals(d, K)[0]) for d in depths])
+    live, codes = pairwise_constraints(depths, K, gt, pairs, normals=normals, config=PairConfig(icp=ICP, live_normals=True))
+    assert np.all(codes == RegistrationCode.SUCCESS) and len(live.i) == len(pairs)
+    for i, j, T_ij in zip(live.i, live.j, live.T_i_j):
+        E = np.linalg.inv(np.linalg.inv(gt[i]) @ gt[j]) @ T_ij
+        assert np.linalg.norm(E[:3, 3]) < 5e-4
