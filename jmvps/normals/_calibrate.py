@@ -228,7 +228,8 @@ def _calibrate(images, lights, mask, iterations, dark, cos_min, outlier):
         def body(i, acc):
             s0 = i * _CHUNK
             r, J = _residual_and_jacobian(log_e, *(chunk(a, s0) for a in (w, obs, gain, d)))  # (C L,), (C L, L)
-            return acc[0] + J.T @ J, acc[1] + J.T @ r, acc[2] + jnp.sum(r**2)
+            return (acc[0] + jax.lax.dot_general(J, J, (((0,), (0,)), ((), ()))),
+                    acc[1] + jax.lax.dot_general(J, r, (((0,), (0,)), ((), ()))), acc[2] + jnp.sum(r**2))
 
         zero = (jnp.zeros((L, L), jnp.float32), jnp.zeros((L,), jnp.float32), jnp.zeros((), jnp.float32))
         JtJ, Jtr, rr = jax.lax.fori_loop(0, n_chunks, body, zero)
