@@ -14,8 +14,9 @@ With ``--mode step`` (or ``both``, side by side on the same capture) it times th
 jitted per-view function :func:`jmvps.step` instead (one program: compiles on the first view
 only; no feature fallback and no drift correction inside, see :mod:`jmvps.pipeline._step`).
 ``--profile`` then traces one more step on the last view (``jax.profiler``) and prints the time
-of its XLA thunks summed by the JAX scope that made them (``jit(_calibrate)``,
-``jit(render)``, ...; exclusive times, ``--profile-depth`` scope levels), the stage breakdown of
+of its XLA thunks summed by the JAX scope that made them (the step's named stages ``lights``,
+``render``, ``normals``, ..., then ``jit(_calibrate)`` etc.; exclusive times, ``--profile-depth``
+scope levels), the stage breakdown of
 the one compiled program; it needs the program's HLO, compiled a second time (a hit of the
 persistent compilation cache, which it turns on in a temporary folder unless
 ``--compilation-cache`` names one).

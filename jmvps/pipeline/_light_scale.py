@@ -31,6 +31,8 @@ __all__ = ["fixed_intensity_residual", "light_depth_scale", "light_depth_scale_j
 #: on the demo view, 1024 / 512 / 256 / 128 -> 33 / 22-27 / 21-32 / 22-35 ms per
 #: :func:`light_depth_scale`, load 2.5-3)
 _CHUNK = 256
+#: observation selection, as :func:`jmvps.normals.calibrate_intensities`'s defaults
+_DARK, _COS_MIN, _OUTLIER = 0.05, 0.1, 0.25
 
 
 def _pack(images, lights: NearLights, mask, stride: int, dark: float):
@@ -84,6 +86,8 @@ def _residual_sums(scales, X0, obs, m0, lights: NearLights, cos_min: float, outl
         eps = 1e-6 * (m00 + m11 + m22)
         m00, m11, m22 = (jnp.where(ok, x + eps, 1.0) for x in (m00, m11, m22))
         m01, m02, m12 = (jnp.where(ok, x, 0.0) for x in (m01, m02, m12))
+        # the adjugate of jmvps.normals._calibrate._solve3 on the separate entries: stacking them
+        # into (S, C, 3, 3) for _solve3 costs 20 -> 26 ms per light_depth_scale (demo view, load 2)
         a00, a01, a02 = m11 * m22 - m12 * m12, m02 * m12 - m01 * m22, m01 * m12 - m02 * m11
         a11, a12, a22 = m00 * m22 - m02 * m02, m01 * m02 - m00 * m12, m00 * m11 - m01 * m01
         det = m00 * a00 + m01 * a01 + m02 * a02
@@ -119,8 +123,8 @@ def _sums_over_chunks(scales, packed, lights, cos_min, outlier):
     return jnp.sqrt(num / jnp.maximum(den, 1e-30))
 
 
-def fixed_intensity_residual(images, lights: NearLights, mask, scale, *, stride: int = 2, dark: float = 0.05,
-                             cos_min: float = 0.1, outlier: float = 0.25):
+def fixed_intensity_residual(images, lights: NearLights, mask, scale, *, stride: int = 2, dark: float = _DARK,
+                             cos_min: float = _COS_MIN, outlier: float = _OUTLIER):
     """Relative RMS residual of the per-pixel Lambertian fit ``I_k = e_k g_k (l_k . b)`` with the
     intensities of ``lights`` fixed and its depth multiplied by ``scale``.
 
@@ -130,6 +134,8 @@ def fixed_intensity_residual(images, lights: NearLights, mask, scale, *, stride:
     """
     packed = _pack(images, lights, mask, stride, dark)
     return _sums_over_chunks(jnp.reshape(jnp.asarray(scale, jnp.float32), (1,)), packed, lights, cos_min, outlier)[0]
+
+
 def light_depth_scale(images, lights: NearLights, mask, *, span: float = 0.12, num: int = 9, stride: int = 2,
                       max_log: float = 0.15):
     """``(scale, ok)``: the factor for ``lights.depth`` minimising :func:`fixed_intensity_residual`.
@@ -142,13 +148,11 @@ def light_depth_scale(images, lights: NearLights, mask, *, span: float = 0.12, n
     195-218 -> 21-34 ms at load 2.5-3; scale equal to float rounding (3e-7), residual within 2.4e-7
     relative.
     """
-    mask = jnp.asarray(mask, bool) & (jnp.asarray(lights.depth) > 0)
-
-    packed = _pack(images, lights, mask, stride, 0.05)
+    packed = _pack(images, lights, mask, stride, _DARK)  # (the mask pixels with depth > 0)
 
     def grid_res(centre, half):
         grid = centre + jnp.linspace(-half, half, num, dtype=jnp.float32)
-        res = _sums_over_chunks(grid, packed, lights, 0.1, 0.25)  # all candidates in one pass over the pixels
+        res = _sums_over_chunks(grid, packed, lights, _COS_MIN, _OUTLIER)  # all candidates in one pass over the pixels
         return grid, jnp.where(jnp.isfinite(res), res, jnp.inf)
 
     grid, res = grid_res(jnp.float32(1.0), jnp.float32(span))

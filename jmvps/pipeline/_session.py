@@ -721,20 +721,18 @@ class Session:
                 with clock("model_fuse"):
                     volume = self.reintegrate([r.T_world_cam for r in self.results if r.fused], reuse=volume)
                 new = []
-                t_register = time.perf_counter()
-                for r in self.results:
-                    if not r.fused or r.index == gauge:
-                        new.append(r)
-                        continue
-                    T0 = np.asarray(r.T_world_cam, np.float32)
-                    md, mn = tsdf.render(volume, self.K, T0, self.image_size)
-                    ref = self._model_reference(np.asarray(md), mn, T0)
-                    res = register.track(r.depth, self.K, ref, T0, config=icp, normals=np.asarray(r.normals, np.float32))
-                    ok = int(res.code) == _SUCCESS and np.all(np.isfinite(np.asarray(res.T_world_cam)))
-                    new.append(r._replace(T_world_cam=np.asarray(res.T_world_cam, np.float64)) if ok else r)
+                with clock("model_register"):
+                    for r in self.results:
+                        if not r.fused or r.index == gauge:
+                            new.append(r)
+                            continue
+                        T0 = np.asarray(r.T_world_cam, np.float32)
+                        md, mn = tsdf.render(volume, self.K, T0, self.image_size)
+                        ref = self._model_reference(np.asarray(md), mn, T0)
+                        res = register.track(r.depth, self.K, ref, T0, config=icp, normals=np.asarray(r.normals, np.float32))
+                        ok = int(res.code) == _SUCCESS and np.all(np.isfinite(np.asarray(res.T_world_cam)))
+                        new.append(r._replace(T_world_cam=np.asarray(res.T_world_cam, np.float64)) if ok else r)
                 self.results = new
-                if timings is not None:
-                    timings["model_register"] = timings.get("model_register", 0.0) + time.perf_counter() - t_register
         with clock("reintegrate"):
             return self.reintegrate([r.T_world_cam for r in self.results if r.fused], reuse=volume)
 

@@ -523,6 +523,9 @@ def _step_jit(params: StepParams, state: StepState, view: StepView):
         net = normals_mod.Pretrained(name, module, params.normals, meta)
     depth_for_lights = jnp.where(valid_model, model_depth, prior_depth)
     passes = max(1, cfg.light_iterations)
+    # the refinement without its traced prior check (a host callback: it would keep the step out
+    # of the persistent compilation cache); the pass refines only the pixels with a usable prior
+    cfg_refine = dataclasses.replace(cfg, refine=dataclasses.replace(cfg.refine, traced_checks=False))
     if cfg.drop_edge_islands:
         with jax.named_scope("islands"):
             islands = refine.shadow_edge_islands(images, mask, params.led_positions, K)
@@ -544,11 +547,8 @@ def _step_jit(params: StepParams, state: StepState, view: StepView):
             prior = depth_mod.align_with_normals(inv, normals, conf, mask, K, cfg.standoff, reference_depth=model_depth,
                                                  reference_mask=valid_model)[0].astype(jnp.float32)
         with jax.named_scope("refine"):
-            # only the pixels with a usable prior (a runtime check would be a host callback, which
-            # keeps the step out of the persistent compilation cache: RefineConfig.traced_checks)
             usable = mask & jnp.isfinite(prior) & (prior > 0)
-            refined = refine_view(dataclasses.replace(cfg, refine=dataclasses.replace(cfg.refine, traced_checks=False)),
-                                  jnp.where(usable, prior, 1.0), normals, conf, usable, K)
+            refined = refine_view(cfg_refine, jnp.where(usable, prior, 1.0), normals, conf, usable, K)
         if cfg.drop_edge_islands:  # not in the stand-off centre, not registered, not fused
             refined = jnp.where(islands, 0.0, refined)
         if cfg.refine_mode != "prior_only":

@@ -2,8 +2,6 @@
 rendered matte sphere with its true depth scaled by a known factor gives that factor back; the
 residual curve is the LED self-calibration's residual at each grid scale; bad settings."""
 
-import functools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -11,16 +9,12 @@ import pytest
 
 from jmvps import depth as D
 from jmvps import normals as N
-from jmvps import sim
+
+from sphere_view import matte_sphere_view
 
 
-@functools.lru_cache(maxsize=None)
 def _view():
-    cfg = sim.SimConfig(num_stops=1, image_size=(128, 128), fx=124.2, fy=128.0, cx=63.2, cy=64.1, material="matte")
-    capture, gt = sim.simulate_capture(sim.make_object("sphere", seed=0, radius=cfg.object_radius), cfg, seed=0, progress=False)
-    e = cfg.ring.led_intensities(cfg.fired_led_ids)
-    return (np.asarray(capture.views[0].images, np.float32), gt.views[0].mask, gt.views[0].depth.astype(np.float32),
-            np.asarray(capture.led_positions, np.float32), np.asarray(capture.K, np.float32), np.asarray(e, np.float32), cfg)
+    return matte_sphere_view((128, 128), 124.2, 128.0, 63.2, 64.1)
 
 
 def _lights(depth):

@@ -15,14 +15,11 @@ from jmvps import sim
 from jmvps.normals._lights import pixel_lights
 from jmvps.pipeline._light_scale import fixed_intensity_residual, light_depth_scale_jit
 
+from sphere_view import matte_sphere_view
 
-@functools.lru_cache(maxsize=None)
+
 def _view():
-    cfg = sim.SimConfig(num_stops=1, image_size=(96, 96), fx=93.0, fy=96.0, cx=47.3, cy=48.1, material="matte")
-    capture, gt = sim.simulate_capture(sim.make_object("sphere", seed=0, radius=cfg.object_radius), cfg, seed=0, progress=False)
-    e = cfg.ring.led_intensities(cfg.fired_led_ids)
-    return (np.asarray(capture.views[0].images, np.float32), gt.views[0].mask, gt.views[0].depth.astype(np.float32),
-            np.asarray(capture.led_positions, np.float32), np.asarray(capture.K, np.float32), np.asarray(e, np.float32), cfg)
+    return matte_sphere_view((96, 96), 93.0, 96.0, 47.3, 48.1)
 
 
 def _lights(depth, e=None):
