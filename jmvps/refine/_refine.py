@@ -49,6 +49,7 @@ __all__ = [
     "refine_depth_eq2",
     "refine_depth_constant_confidence",
     "integrate_normals",
+    "pair_cuts",
 ]
 
 
@@ -206,10 +207,14 @@ def _pair(a, b, how):
     return jnp.minimum(a, b) if how == "min" else 0.5 * (a + b)
 
 
-def _log_depth_problem(zeta_pd, g, lam_pair_src, rho, mask, how) -> GridLeastSquares:
-    """Eq. 3's grid problem for the correction ``x = zeta - zeta_pd`` (see module docstring)."""
+def _log_depth_problem(zeta_pd, g, lam_pair_src, rho, mask, how, cuts=None) -> GridLeastSquares:
+    """Eq. 3's grid problem for the correction ``x = zeta - zeta_pd`` (see module docstring);
+    ``cuts`` ``(H, W, 2)`` bool removes pairs (see :func:`refine_depth`)."""
     m_h = mask[:, 1:] & mask[:, :-1]
     m_v = mask[1:, :] & mask[:-1, :]
+    if cuts is not None:
+        m_h = m_h & ~cuts[:, :-1, 0]
+        m_v = m_v & ~cuts[:-1, :, 1]
     w_h = jnp.where(m_h, _pair(lam_pair_src[:, 1:], lam_pair_src[:, :-1], how), 0.0)
     w_v = jnp.where(m_v, _pair(lam_pair_src[1:, :], lam_pair_src[:-1, :], how), 0.0)
     gu, gv = g
@@ -250,7 +255,7 @@ def _on_mask_box(fn, arrays, **static):
     call of the pipeline); under an outer jit/vmap/grad the mask is traced and the full frame is
     solved. The crop is padded back to the frame (0 outside the mask, as always).
     """
-    depth_prior, normals, confidence, mask, K = arrays
+    depth_prior, normals, confidence, mask, K, cuts = arrays
     if not static["config"].crop_to_mask or is_traced(*[a for a in arrays if a is not None]):
         return fn(*arrays, **static)
     H, W = np.shape(mask)
@@ -262,7 +267,7 @@ def _on_mask_box(fn, arrays, **static):
 
 
 @functools.partial(jax.jit, static_argnames=("fn", "size", "static"))
-def _solve_on_box(depth_prior, normals, confidence, mask, K, v0, u0, *, fn, size, static):
+def _solve_on_box(depth_prior, normals, confidence, mask, K, cuts, v0, u0, *, fn, size, static):
     """Crop, solve and pad back in one compiled call (no per-array dispatches on the host). The
     box's offset ``(v0, u0)`` is traced, so one compilation serves every box of the same size."""
     H, W = mask.shape
@@ -276,7 +281,7 @@ def _solve_on_box(depth_prior, normals, confidence, mask, K, v0, u0, *, fn, size
 
     K = jnp.asarray(K)
     Kc = K.at[0, 2].add(-u0 * K[2, 2]).at[1, 2].add(-v0 * K[2, 2])
-    out = fn(crop(depth_prior), crop(normals), crop(confidence), crop(mask), Kc, **dict(static))
+    out = fn(crop(depth_prior), crop(normals), crop(confidence), crop(mask), Kc, crop(cuts), **dict(static))
     pad = lambda a: jax.lax.dynamic_update_slice(jnp.zeros((H, W), a.dtype), a, (v0, u0))  # noqa: E731
     return out._replace(depth=pad(out.depth), log_depth=pad(out.log_depth), confidence=pad(out.confidence))
 
@@ -287,7 +292,8 @@ def _finish(zeta_pd, x, mask, lam, info) -> RefineResult:
     return RefineResult(depth, zeta, jnp.where(mask, lam, 0.0), info)
 
 
-def refine_depth(depth_prior, normals, confidence, mask, K, config: RefineConfig = RefineConfig()) -> RefineResult:
+def refine_depth(depth_prior, normals, confidence, mask, K, config: RefineConfig = RefineConfig(), *,
+                 cuts=None) -> RefineResult:
     """Refines an aligned metric depth prior with normals and their confidence (paper Eq. 3).
 
     Pure, jittable (``config`` static), vmappable over views, and differentiable w.r.t.
@@ -306,21 +312,44 @@ def refine_depth(depth_prior, normals, confidence, mask, K, config: RefineConfig
         mask: ``(H, W)`` bool object mask.
         K: ``(3, 3)`` intrinsics.
         config: :class:`RefineConfig`.
+        cuts: optional ``(H, W, 2)`` bool: pairs left out of the normal term,
+            ``cuts[v, u, 0]`` the pair ``(v, u)-(v, u+1)``, ``cuts[v, u, 1]`` the pair
+            ``(v, u)-(v+1, u)`` -- occluding depth edges (:func:`pair_cuts` of
+            :func:`jmvps.refine.shadow_edges`), across which integrating the normals would pull
+            the far surface to the near one. A region cut off on every side keeps the prior's
+            offset (the prior term alone places it). Not used by the pipeline: with the LED ring's
+            cuts the Stanford bunny's 36-view reconstruction did not improve (F 0.142 -> 0.136
+            with the depth network's prior, 0.139 either way with the true inverse depth as the
+            prior; its depth errors come from normals integrated along thin parts, not from
+            pairs across the cut edges).
 
     Returns:
         :class:`RefineResult` (depth 0 outside the mask).
     """
     _validate(depth_prior, normals, mask, K, confidence)
-    return _on_mask_box(_refine_depth, (depth_prior, normals, confidence, mask, K), config=config)
+    if cuts is not None and jnp.shape(cuts) != jnp.shape(mask) + (2,):
+        raise ValueError(f"cuts must have shape (H, W, 2) = {jnp.shape(mask) + (2,)}, got {jnp.shape(cuts)}")
+    cuts = None if cuts is None else jnp.asarray(cuts, bool)
+    return _on_mask_box(_refine_depth, (depth_prior, normals, confidence, mask, K, cuts), config=config)
+
+
+def pair_cuts(cut_h, cut_v):
+    """``(H, W, 2)`` bool of :func:`refine_depth`'s ``cuts`` from the horizontal ``(H, W - 1)``
+    and vertical ``(H - 1, W)`` pair arrays of :func:`jmvps.refine.shadow_edges`."""
+    cut_h, cut_v = jnp.asarray(cut_h, bool), jnp.asarray(cut_v, bool)
+    H, W = cut_h.shape[0], cut_v.shape[1]
+    if cut_h.shape != (H, W - 1) or cut_v.shape != (H - 1, W):
+        raise ValueError(f"cut_h {cut_h.shape} and cut_v {cut_v.shape} must be (H, W - 1) and (H - 1, W)")
+    return jnp.stack([jnp.pad(cut_h, ((0, 0), (0, 1))), jnp.pad(cut_v, ((0, 1), (0, 0)))], axis=-1)
 
 
 @functools.partial(jax.jit, static_argnames="config")
-def _refine_depth(depth_prior, normals, confidence, mask, K, config):
+def _refine_depth(depth_prior, normals, confidence, mask, K, cuts, config):
     depth_prior, normals, mask, K, zeta_pd = _prepare(depth_prior, normals, mask, K, config.traced_checks)
     g, _, weight = _normal_gradients(normals, mask, K, config)
     lam = jnp.clip(jnp.nan_to_num(jnp.asarray(confidence, zeta_pd.dtype), nan=0.0), 0.0, 1.0) * weight
     rho = config.prior_scale * jnp.maximum(1.0 - lam, config.confidence_floor)
-    p = _log_depth_problem(zeta_pd, g, lam, rho, mask, config.pair_confidence)
+    p = _log_depth_problem(zeta_pd, g, lam, rho, mask, config.pair_confidence, cuts)
     x, info = solve_grid_least_squares(p, config.solver)
     return _finish(zeta_pd, x, mask, lam, info)
 

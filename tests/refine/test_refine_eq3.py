@@ -149,6 +149,38 @@ def test_plane_exact_normals_biased_prior_recovers_surface():
         assert ard(res.depth, z, m) < 5e-4, method
 
 
+def test_cut_pairs_keep_a_depth_step():
+    """Two tilted planes side by side with a 2 cm step between them (an occluding edge, exact
+    normals and prior): without cuts Eq. 3 integrates the normals across the step and pulls the
+    two planes towards each other (the prior weighs 1 - Lambda, small); with the step's pairs cut
+    (plain reference: the pairs whose two pixels lie on different planes) the solution is the
+    exact depth, and the cuts image matches its definition pair by pair."""
+    z1, n1, _ = analytic_plane(K, H, W, point=(0.0, 0.0, 0.1))
+    z2, n2, _ = analytic_plane(K, H, W, point=(0.0, 0.0, 0.12))
+    right = np.arange(W)[None, :] >= 17
+    right = np.broadcast_to(right, (H, W))
+    z = np.where(right, z2, z1)
+    n = np.where(right[..., None], n2, n1)
+    m = np.ones((H, W), bool)
+    conf = np.full((H, W), 0.9, np.float32)
+    cut_h = right[:, 1:] != right[:, :-1]  # (H, W - 1)
+    cut_v = right[1:, :] != right[:-1, :]  # (H - 1, W): none
+    cuts = np.asarray(R.pair_cuts(cut_h, cut_v))
+    for v in range(H):
+        for u in range(W):
+            assert cuts[v, u, 0] == (u + 1 < W and right[v, u] != right[v, u + 1])
+            assert not cuts[v, u, 1]
+    args = (z.astype(np.float32), n.astype(np.float32), conf, m, K, CONFIGS["cg"])
+    plain = R.refine_depth(*args)
+    cut = R.refine_depth(*args, cuts=cuts)
+    assert ard(plain.depth, z, m) > 0.01
+    assert ard(cut.depth, z, m) < 1e-4
+    with pytest.raises(ValueError, match="cuts"):
+        R.refine_depth(*args, cuts=cuts[:, :-1])
+    with pytest.raises(ValueError, match="cut_h"):
+        R.pair_cuts(cut_h[:, :-1], cut_v)
+
+
 def test_sphere_exact_normals_biased_prior_recovers_shape():
     z, n, m = analytic_sphere(K, H, W)
     b = zero_mean_bias(m)
