@@ -1,5 +1,6 @@
 """Trains the compact depth network (jmvps.depth.DepthNet) with MiDaS' scale-and-shift-invariant
-loss on median images rendered by jmvps.sim (procedural blobs / sculptures only).
+loss on median images rendered by jmvps.sim (procedural shapes only: blobs / sculptures and, with --objects, the extra kinds of
+jmvps.sim._shapes_extra -- never the shared evaluation meshes).
 
 Usage:
     nice -n 10 python train/train_depth.py --num-objects 80 --views 6 --steps 2500 \
@@ -33,6 +34,9 @@ def main():
     ap.add_argument("--out", default="jmvps/weights/depthnet.msgpack")
     ap.add_argument("--max-minutes", type=float, default=30.0, help="stop training after this wall time")
     ap.add_argument("--render-only", action="store_true")
+    ap.add_argument("--objects", nargs="+", default=["blob", "sculpture"],
+                    help="shape kinds drawn uniformly (default blob sculpture; extra: union flat handle open lowpoly)")
+    ap.add_argument("--init", default=None, help="start from these weights (a depthnet.msgpack) instead of random")
     args = ap.parse_args()
 
     t0 = time.time()
@@ -40,7 +44,7 @@ def main():
     if cache.is_file():
         data = dict(np.load(cache))
     else:
-        data = D.render_depth_dataset(args.num_objects, args.views, seed=args.seed, progress=True)
+        data = D.render_depth_dataset(args.num_objects, args.views, seed=args.seed, progress=True, objects=args.objects)
         np.savez_compressed(cache, **data)
     render_s = time.time() - t0
     print(f"dataset: {data['image'].shape[0]} views, {render_s:.0f} s", flush=True)
@@ -54,6 +58,8 @@ def main():
     key = jax.random.PRNGKey(args.seed)
     key, init_key = jax.random.split(key)
     params = model.init(init_key)
+    if args.init:  # fine-tune: same architecture, the given weights
+        model, params = D.load_depth_model(args.init)
     schedule = optax.warmup_cosine_decay_schedule(0.0, args.lr, 100, args.steps, args.lr * 0.02)
     optimizer = optax.adamw(schedule, weight_decay=1e-4)
     state = D.TrainState(params, optimizer.init(params), jax.numpy.zeros((), jax.numpy.int32))

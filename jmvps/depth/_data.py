@@ -15,11 +15,13 @@ def _resize(x, size, interpolation):
 
 
 def render_depth_dataset(num_objects: int, views_per_object: int, seed: int, size: int = 128,
-                         image_size=(250, 250), progress: bool = False):
+                         image_size=(250, 250), progress: bool = False, objects=("blob", "sculpture")):
     """Renders ``num_objects * views_per_object`` median images with ground-truth depth.
 
-    Each object is a random ``"blob"`` or ``"sculpture"`` (``jmvps.sim.make_object``) with a random
-    material (``jmvps.sim.random_material``) seen from ``views_per_object`` stops of a smooth
+    Each object is a random kind of ``objects`` (drawn uniformly): ``"blob"`` or ``"sculpture"``
+    (``jmvps.sim.make_object``, star-shaped) or one of the extra training shapes of
+    ``jmvps.sim._shapes_extra`` (``"union"``, ``"flat"``, ``"handle"``, ``"open"``, ``"lowpoly"``:
+    parts, thin plates, handles, holes, self-occlusion), with a random material (``jmvps.sim.random_material``) seen from ``views_per_object`` stops of a smooth
     trajectory at a random stand-off (8.5-12 cm), elevation (0-40 degrees) and start azimuth,
     lit by the default 8-LED ring; the input is the median over the 8 images (paper §3.2).
 
@@ -30,6 +32,8 @@ def render_depth_dataset(num_objects: int, views_per_object: int, seed: int, siz
         size: output resolution (square); ``image_size`` renders are resized (area / nearest).
         image_size: render resolution ``(H, W)`` (the default rig's 250 x 250).
         progress: show a tqdm bar.
+        objects: the shape kinds to draw from. The default two are the shipped network's data
+            up to session 9; with only them the rng stream (hence the dataset) is unchanged.
 
     Returns:
         dict of numpy arrays: ``image`` ``(N, size, size)`` float32 median images (normalised by
@@ -39,7 +43,12 @@ def render_depth_dataset(num_objects: int, views_per_object: int, seed: int, siz
     import cv2
 
     from .. import sim
+    from ..sim._shapes_extra import EXTRA_OBJECTS, make_extra_object
 
+    objects = tuple(objects)
+    unknown = [o for o in objects if o not in sim.OBJECTS + EXTRA_OBJECTS]
+    if not objects or unknown:
+        raise ValueError(f"objects must name kinds of {sim.OBJECTS + EXTRA_OBJECTS}, got {objects!r}")
     rng = np.random.default_rng(seed)
     images, masks, depths = [], [], []
     it = range(num_objects)
@@ -48,8 +57,15 @@ def render_depth_dataset(num_objects: int, views_per_object: int, seed: int, siz
 
         it = tqdm(it, desc="render", unit="object")
     for i in it:
-        name = "blob" if rng.random() < 0.5 else "sculpture"
-        mesh = sim.make_object(name, seed=int(rng.integers(0, 2**31 - 1)), subdivisions=5)
+        if objects == ("blob", "sculpture"):  # the original draw (same datasets as before)
+            name = "blob" if rng.random() < 0.5 else "sculpture"
+        else:
+            name = objects[int(rng.integers(0, len(objects)))]
+        obj_seed = int(rng.integers(0, 2**31 - 1))
+        if name in sim.OBJECTS:
+            mesh = sim.make_object(name, seed=obj_seed, subdivisions=5)
+        else:
+            mesh = make_extra_object(name, seed=obj_seed)
         cfg = sim.SimConfig(
             image_size=tuple(image_size), num_stops=views_per_object,
             distance=float(rng.uniform(0.085, 0.12)), elevation_deg=float(rng.uniform(0.0, 40.0)),
