@@ -43,8 +43,8 @@ _PAIR_CHUNK = 1024  # pair slots per step of the cost's loop (x 400 candidates: 
 
 
 
-def _pair_cost(r, dp, pp, gg, ww, count):
-    """Unnormalised cost of every candidate ``r`` (robust: squared misfit capped at 0.01).
+def _pair_cost(r, dp, pp, gg, ww, count, cap):
+    """Unnormalised cost of every candidate ``r`` (robust: Geman-McClure of the misfit with scale ``cap``).
 
     Only the first ``count`` pair slots hold pairs (the rest weight 0): a ``fori_loop`` with a
     traced trip count over chunks of ``_PAIR_CHUNK`` slots, every candidate at once in a chunk,
@@ -58,15 +58,16 @@ def _pair_cost(r, dp, pp, gg, ww, count):
         s0 = i * _PAIR_CHUNK
         d, p_, g, w = (jax.lax.dynamic_slice_in_dim(a, s0, _PAIR_CHUNK) for a in (dp, pp, gg, ww))
         e = -d[None] / (p_[None] + r[:, None]) - g[None]
-        return acc + jnp.sum(w[None] * jnp.minimum(e**2, 0.01), axis=1)
+        e2 = e**2
+        return acc + jnp.sum(w[None] * (cap * e2 / (e2 + cap)), axis=1)
 
     n_chunks = (count + _PAIR_CHUNK - 1) // _PAIR_CHUNK
     return jax.lax.fori_loop(0, n_chunks, body, jnp.zeros(r.shape, dp.dtype))
 
 
-@functools.partial(jax.jit, static_argnames=("num_candidates", "max_ratio", "max_pairs", "use_reference"))
+@functools.partial(jax.jit, static_argnames=("num_candidates", "max_ratio", "max_pairs", "use_reference", "max_misfit"))
 def _align(p, normals, confidence, mask, K, standoff, reference_depth, reference_mask, *, num_candidates, max_ratio,
-           max_pairs, use_reference):
+           max_pairs, use_reference, max_misfit):
     """:func:`align_with_normals` after the host checks: ``(depth, info)`` (info of arrays)."""
     H, W = mask.shape
     f32 = p.dtype
@@ -93,10 +94,12 @@ def _align(p, normals, confidence, mask, K, standoff, reference_depth, reference
     terms = (jnp.where(used, dp[idx], 0.0), jnp.where(used, pp[idx], pmed), jnp.where(used, gg[idx], 0.0),
              jnp.where(used, ww[idx], 0.0))
     wsum = jnp.maximum(jnp.sum(terms[3]), 1e-12)
+    # the misfit scale per pixel: max_misfit is per unit of normalised image coordinate
+    misfit_scale = (max_misfit / jnp.sqrt(jnp.abs(K[0, 0] * K[1, 1]))) ** 2
 
     def cost(r):
         # grad log z = -grad p / (p + r) (midpoint value of p for the pair)
-        return _pair_cost(r, *terms, n_used) / wsum
+        return _pair_cost(r, *terms, n_used, misfit_scale) / wsum
 
     lo = -pmin + 1e-3 * jnp.abs(pmed)
     hi = max_ratio * jnp.abs(pmed)
@@ -130,7 +133,8 @@ def _align(p, normals, confidence, mask, K, standoff, reference_depth, reference
 
 def align_with_normals(prior_inv_depth, normals, confidence, mask, K, standoff: Optional[float] = None, *,
                        reference_depth=None, reference_mask=None,
-                       num_candidates: int = 400, max_ratio: float = 50.0, max_pairs: Optional[int] = None):
+                       num_candidates: int = 400, max_ratio: float = 50.0, max_pairs: Optional[int] = None,
+                       max_misfit: float = 2.4):
     """Metric depth from a relative inverse-depth prior, photometric normals and the stand-off.
 
     Traceable: inside an outer ``jax.jit`` every array (and ``standoff``) may be traced; then only
@@ -160,6 +164,19 @@ def align_with_normals(prior_inv_depth, normals, confidence, mask, K, standoff: 
             count rounded up to a power of two, few distinct programs). Pairs beyond it (raster
             order, vertical pairs last) are left out of the fit and counted in
             ``info["dropped_pairs"]``; the cost grows with the capacity.
+        max_misfit: robust scale of one pair's log-depth-gradient misfit ``e``, per unit of
+            normalised image coordinate (``e`` per pixel times the focal length, so the same
+            setting at every resolution): a pair costs ``c e^2 / (e^2 + c)`` (Geman-McClure),
+            ``c = (max_misfit / f)^2``. It must stay well below the log-depth step of an
+            occlusion edge: a pair across an edge fits better the more ``r`` compresses the
+            depth range (the step shrinks as ``1 / (p + r)``), and with thousands of them a loose
+            scale makes the fit flatten the whole view. Measured on 4 views of the Stanford bunny
+            (f = 240 px) with its ground-truth inverse depth: the former hard cap at 0.1 per
+            pixel (24 here) fitted ``r`` = 22-88 instead of 0 (ears 10 mm too near, scaled ARD
+            7.5-8.9 %); 2.4 (0.01 per pixel at f = 240, about 1 mm of depth per pixel at 10 cm):
+            ``r`` = 0.10-0.21 and ARD 0.11-0.16 % with the ground-truth normals, 0.02-0.55 % with
+            the pipeline's. A hard cap at 2.4 does as well on the bunny but makes the fit jumpy
+            (a resumed 64 px run's poses moved by 3e-4, tests/pipeline/test_step.py).
 
     Returns:
         ``(depth, info)``: ``(H, W)`` float32 metric depth (0 outside the mask) and a dict with
@@ -211,7 +228,7 @@ def align_with_normals(prior_inv_depth, normals, confidence, mask, K, standoff: 
         jnp.asarray(reference_depth, jnp.float32) if use_reference else None,
         jnp.asarray(reference_mask, bool) if use_reference else None,
         num_candidates=int(num_candidates), max_ratio=float(max_ratio), max_pairs=None if max_pairs is None else int(max_pairs),
-        use_reference=use_reference)
+        use_reference=use_reference, max_misfit=float(max_misfit))
     if traced:
         return depth, info
     if use_reference and not bool(info["from_reference"]) and standoff is None:

@@ -41,6 +41,28 @@ def test_scale_from_reference_depth():
     assert np.median(np.abs(out[m] / z[m] - 1)) < 5e-3
 
 
+def test_occlusion_edges_do_not_flatten_the_view():
+    """A small sphere in front of a large one: the pairs across the occlusion edge (a log-depth
+    step of ~0.3 per pixel) must not pull the shift towards compressing the depth range. With the
+    former hard cap (0.1 per pixel) the fit flattened the view: ratio 24.8 instead of 20, ARD 1.3 %
+    after the scale."""
+    H, W = 120, 152
+    K = np.array([[150.0, 0, 77.4], [0, 141.0, 58.6], [0, 0, 1]])
+    z1, n1, m1 = _sphere(K, H, W, np.array([0.0, 0.0, 0.13]), 0.04)
+    z2, n2, m2 = _sphere(K, H, W, np.array([0.012, 0.008, 0.085]), 0.014)
+    front = m2 & (~m1 | (z2 < z1))
+    z = np.where(front, z2, z1)
+    n = np.where(front[..., None], n2, n1)
+    m = m1 | m2
+    p = np.where(m, 3.0 / np.where(m, z, 1) - 20.0, 0)
+    out, info = depth.align_with_normals(p, n, np.ones((H, W)), m, K, 0.12)
+    assert info["ratio"] == pytest.approx(20.0, rel=2e-2)
+    s = np.median(out[m] / z[m])  # the scale (object-centre heuristic) is not under test here
+    assert np.mean(np.abs(out[m] / (s * z[m]) - 1)) < 2e-3
+    _, loose = depth.align_with_normals(p, n, np.ones((H, W)), m, K, 0.12, max_misfit=0.1 * 145.3)
+    assert abs(loose["ratio"] - 20.0) > 1.0  # the failure the cap prevents (so the test can fail)
+
+
 def test_bad_input():
     m = np.zeros((8, 9), bool)
     with pytest.raises(ValueError, match="empty"):
@@ -68,7 +90,11 @@ def test_pair_cost_sums_the_used_slots_chunk_by_chunk():
     ww[count:] = 0.0  # what _align stores in the unused slots of the last chunk read
     ww[3 * _PAIR_CHUNK:] = 1e6  # a chunk never read
     r = np.array([-0.5, 0.0, 0.3, 2.0, 40.0], np.float32)
-    got = np.asarray(_pair_cost(jnp.asarray(r), *(jnp.asarray(a) for a in (dp, pp, gg, ww)), jnp.int32(count)))
-    want = [sum(float(ww[i]) * min((-float(dp[i]) / (float(pp[i]) + float(rk)) - float(gg[i])) ** 2, 0.01)
-                for i in range(count)) for rk in r]
+    cap = 0.01
+    got = np.asarray(_pair_cost(jnp.asarray(r), *(jnp.asarray(a) for a in (dp, pp, gg, ww)), jnp.int32(count), cap))
+    def gm(e):
+        return cap * e * e / (e * e + cap)
+
+    want = [sum(float(ww[i]) * gm(-float(dp[i]) / (float(pp[i]) + float(rk)) - float(gg[i])) for i in range(count))
+            for rk in r]
     np.testing.assert_allclose(got, want, rtol=1e-5)
