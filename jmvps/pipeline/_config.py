@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal
+from typing import Literal, Optional
 
 from ..refine import RefineConfig
 from ..register import IcpConfig, TrackerConfig
@@ -42,6 +42,16 @@ class PipelineConfig:
             shipped LCNet, pooled over the stops seen so far — the paper's uncalibrated set-up),
             ``"lcnet_single"`` (LCNet without pooling), ``"ground_truth"`` (the capture's ground
             truth, for the paper's Table 4 ablation).
+        lcnet_symmetrize: LCNet's test-time averaging over the 8 flips / transposes of its input
+            (``LCNetConfig.symmetrize``, on in the shipped config: 8 network passes per view).
+            None (default): off when the rig's LED positions are known (always in
+            :func:`jmvps.pipeline.step`), on when a :class:`Session` estimates them from the
+            pooled directions. With known positions the near-field light model uses LCNet only
+            for the pooled relative intensities, which every view re-calibrates: measured on the
+            demo (seed 0), symmetrised / not: F 0.976 / 0.9755, normals 0.690 / 0.691 deg, mean
+            rotation error 0.60 / 0.60 deg; the pooled LED directions (a reported diagnostic) 0.91
+            / 1.42 deg off (seed 1: F 0.907 both, 0.92 / 1.40 deg); the step 0.60 -> 0.52 s per later
+            view (alternating in one process, load 3.6).
         light_model: ``"near"`` (point LEDs at the capture's known positions, or positions
             estimated from the pooled directions; per-pixel light vectors from the current depth)
             or ``"distant"`` (one direction per LED, as SDPS-Net/CNN-PS assume). On our rig (LEDs
@@ -204,6 +214,7 @@ class PipelineConfig:
     """
 
     lights: Literal["lcnet", "lcnet_single", "ground_truth"] = "lcnet"
+    lcnet_symmetrize: Optional[bool] = None
     light_model: Literal["near", "distant"] = "near"
     light_iterations: int = 2
     led_mu: float = 1.0
@@ -234,6 +245,8 @@ class PipelineConfig:
     engine: Literal["auto", "step", "stages"] = "auto"
 
     def __post_init__(self):
+        if self.lcnet_symmetrize not in (None, True, False):
+            raise ValueError(f"PipelineConfig.lcnet_symmetrize must be None, True or False, got {self.lcnet_symmetrize!r}")
         if self.lost_views not in ("skip", "odometry"):
             raise ValueError(f"PipelineConfig.lost_views must be 'skip' or 'odometry', got {self.lost_views!r}")
         if self.light_depth_scale not in ("off", "lights", "depth"):

@@ -450,7 +450,8 @@ class Session:
                 raise ValueError("lights='ground_truth' needs the view's ground truth")
             return np.asarray(gt.light_directions, np.float32), np.asarray(gt.light_intensities, np.float32)
         params, lcfg = self.models.lcnet
-        est = lights_mod.apply(params, jnp.asarray(images), jnp.asarray(mask), lcfg)
+        sym = self.led_positions is None if cfg.lcnet_symmetrize is None else bool(cfg.lcnet_symmetrize)
+        est = lights_mod.apply(params, jnp.asarray(images), jnp.asarray(mask), dataclasses.replace(lcfg, symmetrize=sym))
         dirs, ints = np.asarray(est.directions), np.asarray(est.intensities)
         if cfg.lights == "lcnet_single":
             return dirs, ints

@@ -67,7 +67,9 @@ class _Static:
         self.image_size = tuple(int(s) for s in image_size)
         self.num_lights = int(num_lights)
         self.history = int(history)
-        self.lcnet_config = models.lcnet[1] if models.lcnet is not None else None
+        # the step always knows the LED positions: LCNet's symmetrisation only when asked for
+        self.lcnet_config = None if models.lcnet is None else dataclasses.replace(
+            models.lcnet[1], symmetrize=bool(config.lcnet_symmetrize))
         net = models.normals
         self.normals_net = None if net is None else (net.name, net.module, net.meta)
         self.depth_model = models.depth[0] if models.depth is not None else None

@@ -151,3 +151,38 @@ def test_engine_choice(capture, models):
     assert not pipeline.Session(cap.K, cap.image_size, CONFIG, models).uses_step  # LED positions unknown
     with pytest.raises(ValueError, match="ground_truth"):
         pipeline.Session(cap.K, cap.image_size, dataclasses.replace(stages, engine="step"), models, led_positions=cap.led_positions)
+
+
+def test_lcnet_symmetrisation_follows_the_config(capture, models):
+    """The step knows the LED positions, so it runs LCNet once per view (no test-time
+    symmetrisation) unless the config asks for it; the shipped LCNet config itself is unchanged."""
+    cap, _ = capture
+    assert models.lcnet[1].symmetrize  # the shipped default (jmvps.lights.apply users)
+    for value, want in ((None, False), (False, False), (True, True)):
+        cfg = dataclasses.replace(CONFIG, lcnet_symmetrize=value)
+        params = pipeline.step_params(cap.K, cap.image_size, cap.led_positions, config=cfg, models=models)
+        assert params.static.lcnet_config.symmetrize is want
+    with pytest.raises(ValueError, match="lcnet_symmetrize"):
+        dataclasses.replace(CONFIG, lcnet_symmetrize="yes")
+
+
+def test_session_symmetrises_lcnet_only_without_led_positions(capture, models, monkeypatch):
+    """Session's stages: LCNet's directions place the LEDs when the rig's positions are unknown
+    (then the symmetrised estimate), else only its pooled intensities are used (one pass)."""
+    from jmvps.pipeline import _session
+
+    cap, _ = capture
+    seen = []
+    real = _session.lights_mod.apply
+
+    def spy(params, images, mask, config):
+        seen.append(config.symmetrize)
+        return real(params, images, mask, config)
+
+    monkeypatch.setattr(_session.lights_mod, "apply", spy)
+    v = cap.views[0]
+    for P, value, want in ((cap.led_positions, None, False), (None, None, True), (cap.led_positions, True, True)):
+        cfg = dataclasses.replace(CONFIG, engine="stages", lcnet_symmetrize=value)
+        s = pipeline.Session(cap.K, cap.image_size, cfg, models, led_positions=P)
+        s._lights(v.images, v.mask, None)
+        assert seen[-1] is want
