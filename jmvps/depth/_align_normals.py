@@ -175,8 +175,10 @@ def align_with_normals(prior_inv_depth, normals, confidence, mask, K, standoff: 
             pixel (24 here) fitted ``r`` = 22-88 instead of 0 (ears 10 mm too near, scaled ARD
             7.5-8.9 %); 2.4 (0.01 per pixel at f = 240, about 1 mm of depth per pixel at 10 cm):
             ``r`` = 0.10-0.21 and ARD 0.11-0.16 % with the ground-truth normals, 0.02-0.55 % with
-            the pipeline's. A hard cap at 2.4 does as well on the bunny but makes the fit jumpy
-            (a resumed 64 px run's poses moved by 3e-4, tests/pipeline/test_step.py).
+            the pipeline's. A hard cap at 0.01 per pixel did as well on the bunny but made the fit
+            jumpy: a resumed run of the 64 px test capture (tests/pipeline/test_step.py) moved its
+            poses by 3e-4 (this kernel at 0.01 per pixel: 9e-5; at 2.4 normalised, 0.039 per
+            pixel there: within the test's 2e-5).
 
     Returns:
         ``(depth, info)``: ``(H, W)`` float32 metric depth (0 outside the mask) and a dict with
