@@ -56,6 +56,25 @@ def evaluate_mesh(mesh, gt_mesh, *, gt_views=None, K=None, tau_mm=0.5, num_sampl
     return {k: float(v) for k, v in dataclasses.asdict(res).items()}
 
 
+def icp_refined(mesh, gt_mesh, *, num_points: int = 20_000, max_iterations: int = 30, seed: int = 0):
+    """``(mesh', T)``: ``mesh`` moved by a rigid point-to-point ICP onto ``gt_mesh`` (trimesh's
+    ``registration.icp``, nearest neighbours among ``10 num_points`` surface samples of the ground
+    truth; it leaves ~0.08 mm of a 0.5 mm offset on a procedural object), the Tanks-and-Temples
+    refinement of a trajectory alignment. It removes what the
+    trajectory cannot fix: the gauge of a symmetric object (a sphere's rotation about its centre
+    is unobservable to the registration, and the trajectory alignment then offsets its mesh).
+    Diagnostic only: it uses the ground-truth geometry."""
+    import trimesh
+
+    src, _ = trimesh.sample.sample_surface(mesh, num_points, seed=seed)
+    dst, _ = trimesh.sample.sample_surface(gt_mesh, 10 * num_points, seed=seed + 1)
+    T, _, _ = trimesh.registration.icp(np.asarray(src), np.asarray(dst), max_iterations=max_iterations, threshold=1e-10,
+                                       scale=False)
+    moved = mesh.copy()
+    moved.apply_transform(T)
+    return moved, np.asarray(T, np.float64)
+
+
 def write_outputs(out: Path, session, mesh, gt, gt_by_name, skipped, *, wall_time, mesh_time, write_views=True,
                   metric_samples: int = 200_000, nominal_by_name=None, end_stage=None) -> dict:
     from .. import metrics
@@ -141,6 +160,12 @@ def write_outputs(out: Path, session, mesh, gt, gt_by_name, skipped, *, wall_tim
             mesh_al = mesh.copy()
             mesh_al.apply_transform(pe.T_gt_est)
             report["mesh_metrics"] = evaluate_mesh(mesh_al, gt.mesh, gt_views=gt_views, K=session.K, num_samples=metric_samples)
+            # and after an ICP refinement of that alignment (uses the ground-truth geometry)
+            mesh_i, T_icp = icp_refined(mesh_al, gt.mesh)
+            report["mesh_metrics_icp"] = dict(
+                evaluate_mesh(mesh_i, gt.mesh, gt_views=gt_views, K=session.K, num_samples=metric_samples),
+                icp_rotation_deg=float(np.degrees(np.arccos(np.clip((np.trace(T_icp[:3, :3]) - 1) / 2, -1, 1)))),
+                icp_translation_mm=float(np.linalg.norm(T_icp[:3, 3]) * 1e3))
             # the same after a similarity alignment of the trajectory: separates the global scale
             # (set once, by the first view's stand-off) from the shape and pose errors
             pe_s = metrics.pose_errors(T_est, T_gt, mode="sim3")
@@ -198,15 +223,21 @@ def _markdown(r: dict) -> str:
     if "mesh_metrics" in r:
         m = r["mesh_metrics"]
         ms = r.get("mesh_metrics_sim3", {})
+        mi = r.get("mesh_metrics_icp", {})
         lines += ["", "## Accuracy against ground truth", "",
                   "Mesh in the frame of the ground-truth trajectory (rigid alignment of the estimated camera "
-                  "poses; no ground-truth geometry is used), and after a similarity alignment (the global scale "
-                  "comes from the first view's stand-off).", "",
-                  "| metric | rigid | similarity |", "| --- | --- | --- |"]
+                  "poses; no ground-truth geometry is used), after a similarity alignment (the global scale "
+                  "comes from the first view's stand-off), and after an ICP refinement of the rigid alignment "
+                  "onto the ground-truth surface (as Tanks and Temples; it removes e.g. a symmetric object's "
+                  "unobservable gauge).", "",
+                  "| metric | rigid | similarity | rigid + ICP |", "| --- | --- | --- | --- |"]
+        cell = lambda d, k: f"{d[k]:.4f}" if k in d else ""  # noqa: E731
         for k, v in m.items():
-            lines.append(f"| {k} | {v:.4f} | {ms[k]:.4f} |" if k in ms else f"| {k} | {v:.4f} | |")
+            lines.append(f"| {k} | {v:.4f} | {cell(ms, k)} | {cell(mi, k)} |")
         if "scale" in ms:
-            lines.append(f"| trajectory scale | 1 | {ms['scale']:.4f} |")
+            lines.append(f"| trajectory scale | 1 | {ms['scale']:.4f} | |")
+        if "icp_rotation_deg" in mi:
+            lines.append(f"| ICP motion | | | {mi['icp_rotation_deg']:.3f}° / {mi['icp_translation_mm']:.3f} mm |")
     if "pose" in r:
         p = r["pose"]
         lines += ["", f"- pose error: max {p['max_rotation_deg']:.3f}° / {p['max_translation_mm']:.3f} mm, "

@@ -58,3 +58,24 @@ def test_visible_points_match_a_ray_cast():
     assert not seen[back].any()
     with pytest.raises(ValueError, match=r"\(N, 3\)"):
         visible_points(pts[:, :2], depth, None, K, T[None])
+
+
+def test_icp_refinement_undoes_a_small_rigid_offset():
+    """jmvps.pipeline._report.icp_refined (the report's ICP-refined alignment): a non-symmetric
+    procedural object moved by 0.4 deg and 0.5 mm (mean vertex offset 0.54 mm) comes back to a
+    mean 0.075 mm (measured; point-to-point ICP on surface samples), and the returned transform
+    is the one applied."""
+    from jmvps import sim
+    from jmvps.geometry import se3_exp
+    from jmvps.pipeline._report import icp_refined
+
+    gt = sim.make_object("sculpture", seed=1, subdivisions=4)
+    xi = np.array([0.0003, -0.0004, 0.0001, 0.004, -0.005, 0.003])  # (v metres, w radians)
+    T = np.asarray(se3_exp(xi), np.float64)
+    moved = gt.copy()
+    moved.apply_transform(T)
+    back, T_icp = icp_refined(moved, gt)
+    err = np.linalg.norm(np.asarray(back.vertices) - np.asarray(gt.vertices), axis=1)
+    assert np.linalg.norm(np.asarray(moved.vertices) - np.asarray(gt.vertices), axis=1).mean() > 3e-4
+    assert err.mean() < 1e-4 and err.max() < 1.5e-4, (err.mean(), err.max())
+    np.testing.assert_allclose(np.asarray(back.vertices), np.asarray(moved.vertices) @ T_icp[:3, :3].T + T_icp[:3, 3], atol=1e-12)

@@ -66,6 +66,9 @@ def test_reconstruct_tiny_capture(tiny_capture, full_run):
         np.testing.assert_allclose(got["translation_mm"], want.translation * 1e3, atol=1e-9)
     assert res.report["pose"]["raw_registered"]["rotation_deg"][0] < 1e-6  # the first stop starts at the truth
     assert "raw pose error (no alignment), the robot's odometry alone" in (out / "report.md").read_text()
+    mi = res.report["mesh_metrics_icp"]  # the ICP-refined alignment is reported next to the rigid one
+    assert set(res.report["mesh_metrics"]) <= set(mi) and mi["icp_translation_mm"] >= 0
+    assert "| ICP motion |" in (out / "report.md").read_text()
     # sanity, not accuracy (that is measured by the demo report and evaluate/eval_pipeline_views.py):
     # the mesh lies on the object (median distance to the true surface well below the object's 4 cm radius)
     import trimesh
