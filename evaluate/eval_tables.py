@@ -134,6 +134,7 @@ def _reconstruct(name, args, tag, *, sim_kw=None, config_kw=None, resume_from=No
     row = dict(object=name, tag=tag, material=sim_cfg.material if isinstance(sim_cfg.material, str) else "custom",
                views=len(capture.views), fused=r["num_fused"], fscore=m.get("fscore"), precision=m.get("precision"),
                recall=m.get("recall"), chamfer_mm=m.get("chamfer_l1_mm"), wall_s=wall,
+               fscore_icp=r.get("mesh_metrics_icp", {}).get("fscore"),
                per_view_median_s=t["total"]["median"], first_view_s=t["total"]["first"], mesh_s=r["mesh_extraction_s"],
                stages_median_s={k: v["median"] for k, v in t.items() if k != "total"},
                rotation_deg=r.get("pose", {}).get("rotation_deg"), translation_mm=r.get("pose", {}).get("translation_mm"),
@@ -249,7 +250,8 @@ def _section(title, data, body):
     note = " **(quick settings: machinery check, not the paper's protocol)**" if s.get("quick") else ""
     commits = sorted({r.get("commit") or s.get("commit") or "?" for r in data["rows"]})
     return [f"## {title}", "", f"last run `{s['command']}` — {s['views']} views, {s['size']}² px, TSDF {s['resolution']}, "
-            f"S = {s['samples']}{note}; code at commit {', '.join(commits)}", ""] + body + [""]
+            f"S = {s['samples']}{note}; code at commit {', '.join(commits)}", ""] + body + (
+                ["", f"Note: {s['note']}"] if s.get("note") else []) + [""]
 
 
 def write_results(args=None):
@@ -266,15 +268,19 @@ def write_results(args=None):
         for r in d["rows"]:
             by.setdefault(r["object"], {})[r["tag"]] = r
         reg = lambda r: "-" if r.get("registered") is None else str(r["registered"])  # noqa: E731
-        body = _table(["object", "material", "ours", "ours + IBA", "ours + MVR", "Chamfer ours + MVR (mm)", "views fused (ours / IBA)",
-                       "views registered (ours / IBA)", "commit"],
+        body = _table(["object", "material", "ours", "ours + IBA", "ours + MVR", "ours + MVR, ICP-refined alignment",
+                       "Chamfer ours + MVR (mm)", "views fused (ours / IBA)", "views registered (ours / IBA)", "commit"],
                       [[o, t["ours"]["material"], _f(t.get("ours", {}).get("fscore")), _f(t.get("ours+IBA", {}).get("fscore")),
-                        _f(t.get("ours+MVR", {}).get("fscore")), _f(t.get("ours+MVR", {}).get("chamfer_mm")),
+                        _f(t.get("ours+MVR", {}).get("fscore")), _f(t.get("ours+MVR", {}).get("fscore_icp")),
+                        _f(t.get("ours+MVR", {}).get("chamfer_mm")),
                         f"{t['ours']['fused']} / {t.get('ours+IBA', {}).get('fused', '-')} of {t['ours']['views']}",
                         f"{reg(t['ours'])} / {reg(t.get('ours+IBA', {}))} of {t['ours']['views'] - 1}",
                         t["ours"].get("commit", "?")] for o, t in by.items()])
         body += ["", "Views registered: poses from a registration (the first view excluded); every other fused view was "
-                 "lost by the tracker and fused at the robot's odometry prediction (`lost_views=\"odometry\"`)."]
+                 "lost by the tracker and fused at the robot's odometry prediction (`lost_views=\"odometry\"`). "
+                 "ICP-refined alignment: the report's `mesh_metrics_icp` (the trajectory alignment refined by ICP onto "
+                 "the ground-truth surface, as Tanks and Temples; it removes e.g. the sphere's unobservable rotation "
+                 "about its centre)."]
         lines += _section("Table 1 — F-score per object", d, body)
         body = _table(["object", "first view (s)", "median per view (s)", "mesh (s)", "whole run (s)", "slowest stage (median s)"],
                       [[o, _f(t["ours"]["first_view_s"], 1), _f(t["ours"]["per_view_median_s"], 2), _f(t["ours"]["mesh_s"], 1),
