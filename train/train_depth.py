@@ -1,6 +1,6 @@
 """Trains the compact depth network (jmvps.depth.DepthNet) with MiDaS' scale-and-shift-invariant
-loss on median images rendered by jmvps.sim (procedural shapes only: blobs / sculptures and, with --objects, the extra kinds of
-jmvps.sim._shapes_extra -- never the shared evaluation meshes).
+loss on median images rendered by jmvps.sim (procedural shapes only: blobs / sculptures and, with
+--objects, the extra kinds of jmvps.sim._shapes_extra -- never the shared evaluation meshes).
 
 Usage:
     nice -n 10 python train/train_depth.py --num-objects 80 --views 6 --steps 2500 \
@@ -57,9 +57,10 @@ def main():
     model = D.DepthModel()
     key = jax.random.PRNGKey(args.seed)
     key, init_key = jax.random.split(key)
-    params = model.init(init_key)
     if args.init:  # fine-tune: same architecture, the given weights
         model, params = D.load_depth_model(args.init)
+    else:
+        params = model.init(init_key)
     schedule = optax.warmup_cosine_decay_schedule(0.0, args.lr, 100, args.steps, args.lr * 0.02)
     optimizer = optax.adamw(schedule, weight_decay=1e-4)
     state = D.TrainState(params, optimizer.init(params), jax.numpy.zeros((), jax.numpy.int32))

@@ -21,9 +21,10 @@ def render_depth_dataset(num_objects: int, views_per_object: int, seed: int, siz
     Each object is a random kind of ``objects`` (drawn uniformly): ``"blob"`` or ``"sculpture"``
     (``jmvps.sim.make_object``, star-shaped) or one of the extra training shapes of
     ``jmvps.sim._shapes_extra`` (``"union"``, ``"flat"``, ``"handle"``, ``"open"``, ``"lowpoly"``:
-    parts, thin plates, handles, holes, self-occlusion), with a random material (``jmvps.sim.random_material``) seen from ``views_per_object`` stops of a smooth
-    trajectory at a random stand-off (8.5-12 cm), elevation (0-40 degrees) and start azimuth,
-    lit by the default 8-LED ring; the input is the median over the 8 images (paper §3.2).
+    parts, thin plates, handles, holes, self-occlusion), with a random material
+    (``jmvps.sim.random_material``) seen from ``views_per_object`` stops of a smooth trajectory at
+    a random stand-off (8.5-12 cm), elevation (0-40 degrees) and start azimuth, lit by the
+    default 8-LED ring; the input is the median over the 8 images (paper §3.2).
 
     Args:
         num_objects: number of random objects.

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["write_outputs", "evaluate_mesh"]
+__all__ = ["write_outputs", "evaluate_mesh", "gt_reference"]
 
 #: per-view stages of the "stages" engine, then those of the "step" engine (the one jitted step,
 #: the host feature fallback of a view ICP rejected); "drift" is common to both
@@ -41,27 +41,41 @@ def _scalar_png(x, mask, lo=None, hi=None):
     return img
 
 
-def evaluate_mesh(mesh, gt_mesh, *, gt_views=None, K=None, tau_mm=0.5, num_samples=200_000, seed=0) -> dict:
+def evaluate_mesh(mesh, gt_mesh, *, gt_views=None, K=None, tau_mm=0.5, num_samples=200_000, seed=0,
+                  reference=None) -> dict:
     """F-score / precision / recall at ``tau_mm`` and Chamfer-L1 (mm) against the ground-truth
-    surface, limited to what the ground-truth views saw when they (and ``K``) are given."""
+    surface, limited to what the ground-truth views saw when they (and ``K``) are given.
+
+    ``reference``: :func:`gt_reference` of the same arguments, to score several alignments of a
+    mesh against one ground-truth sample (the same numbers as without it)."""
     import dataclasses
 
     from .. import metrics
 
-    vis = None
-    if gt_views is not None and K is not None:
-        vis = dict(depths=np.stack([v.depth for v in gt_views]), masks=np.stack([v.mask for v in gt_views]),
-                   K=np.asarray(K), T_world_cams=np.stack([v.T_world_cam for v in gt_views]))
-    res = metrics.mesh_metrics(mesh, gt_mesh, tau_mm=tau_mm, num_samples=num_samples, visibility=vis, seed=seed)
+    g, seen = gt_reference(gt_mesh, gt_views=gt_views, K=K, num_samples=num_samples, seed=seed) if reference is None else reference
+    p = metrics.sample_surface(mesh, num_samples, seed=seed)
+    res = metrics.point_metrics(p, g, tau_mm=tau_mm, gt_visible=seen)
     return {k: float(v) for k, v in dataclasses.asdict(res).items()}
+
+
+def gt_reference(gt_mesh, *, gt_views=None, K=None, num_samples=200_000, seed=0):
+    """``(points, visible)``: the ground-truth surface sample of :func:`evaluate_mesh` (that of
+    ``jmvps.metrics.mesh_metrics``) and which of its points the views saw (None without views)."""
+    from .. import metrics
+
+    g = metrics.sample_surface(gt_mesh, num_samples, seed=seed + 1)
+    if gt_views is None or K is None:
+        return g, None
+    vis = dict(depths=np.stack([v.depth for v in gt_views]), masks=np.stack([v.mask for v in gt_views]),
+               K=np.asarray(K), T_world_cams=np.stack([v.T_world_cam for v in gt_views]))
+    return g, metrics.visible_points(g, **vis)
 
 
 def icp_refined(mesh, gt_mesh, *, num_points: int = 20_000, max_iterations: int = 30, seed: int = 0):
     """``(mesh', T)``: ``mesh`` moved by a rigid point-to-point ICP onto ``gt_mesh`` (trimesh's
     ``registration.icp``, nearest neighbours among ``10 num_points`` surface samples of the ground
     truth; it leaves ~0.08 mm of a 0.5 mm offset on a procedural object), the Tanks-and-Temples
-    refinement of a trajectory alignment. It removes what the
-    trajectory cannot fix: the gauge of a symmetric object (a sphere's rotation about its centre
+    refinement of a trajectory alignment. It removes what the trajectory cannot fix: the gauge of a symmetric object (a sphere's rotation about its centre
     is unobservable to the registration, and the trajectory alignment then offsets its mesh).
     Diagnostic only: it uses the ground-truth geometry."""
     import trimesh
@@ -78,6 +92,7 @@ def icp_refined(mesh, gt_mesh, *, num_points: int = 20_000, max_iterations: int 
 def write_outputs(out: Path, session, mesh, gt, gt_by_name, skipped, *, wall_time, mesh_time, write_views=True,
                   metric_samples: int = 200_000, nominal_by_name=None, end_stage=None) -> dict:
     from .. import metrics
+    from ..geometry import rotation_angle
 
     out = Path(out)
     results = session.results
@@ -159,19 +174,22 @@ def write_outputs(out: Path, session, mesh, gt, gt_by_name, skipped, *, wall_tim
             # simulator's object frame; evaluate in the frame aligned to the ground-truth trajectory
             mesh_al = mesh.copy()
             mesh_al.apply_transform(pe.T_gt_est)
-            report["mesh_metrics"] = evaluate_mesh(mesh_al, gt.mesh, gt_views=gt_views, K=session.K, num_samples=metric_samples)
+            # one ground-truth sample for the three alignments below
+            ev = dict(gt_views=gt_views, K=session.K, num_samples=metric_samples)
+            ev["reference"] = gt_reference(gt.mesh, **ev)
+            report["mesh_metrics"] = evaluate_mesh(mesh_al, gt.mesh, **ev)
             # and after an ICP refinement of that alignment (uses the ground-truth geometry)
             mesh_i, T_icp = icp_refined(mesh_al, gt.mesh)
             report["mesh_metrics_icp"] = dict(
-                evaluate_mesh(mesh_i, gt.mesh, gt_views=gt_views, K=session.K, num_samples=metric_samples),
-                icp_rotation_deg=float(np.degrees(np.arccos(np.clip((np.trace(T_icp[:3, :3]) - 1) / 2, -1, 1)))),
+                evaluate_mesh(mesh_i, gt.mesh, **ev),
+                icp_rotation_deg=float(np.degrees(float(rotation_angle(T_icp[:3, :3])))),
                 icp_translation_mm=float(np.linalg.norm(T_icp[:3, 3]) * 1e3))
             # the same after a similarity alignment of the trajectory: separates the global scale
             # (set once, by the first view's stand-off) from the shape and pose errors
             pe_s = metrics.pose_errors(T_est, T_gt, mode="sim3")
             mesh_s = mesh.copy()
             mesh_s.apply_transform(pe_s.T_gt_est @ np.diag([pe_s.scale, pe_s.scale, pe_s.scale, 1.0]))
-            report["mesh_metrics_sim3"] = dict(evaluate_mesh(mesh_s, gt.mesh, gt_views=gt_views, K=session.K, num_samples=metric_samples),
+            report["mesh_metrics_sim3"] = dict(evaluate_mesh(mesh_s, gt.mesh, **ev),
                                                scale=float(pe_s.scale))
         _plots(out, T_est, T_gt, pe)
     (out / "report.json").write_text(json.dumps(report, indent=1))
