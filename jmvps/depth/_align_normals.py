@@ -38,7 +38,7 @@ __all__ = ["align_with_normals"]
 _MIN_PAIRS = 8192  # the smallest eager pair capacity
 _RIDGE = 1e-2  # jmvps.lights.object_centre's default
 _ZOOMS, _ZOOM_POINTS = 2, 64
-_PAIR_CHUNK = 1024  # pair slots per step of the cost's loop (x 400 candidates: 1.6 MB of float32)
+_PAIR_CHUNK = 2048  # pair slots per step of the cost's loop (x 400 candidates: 3.3 MB of float32)
 
 
 
@@ -59,7 +59,9 @@ def _pair_cost(r, dp, pp, gg, ww, count, cap):
         d, p_, g, w = (jax.lax.dynamic_slice_in_dim(a, s0, _PAIR_CHUNK) for a in (dp, pp, gg, ww))
         e = -d[None] / (p_[None] + r[:, None]) - g[None]
         e2 = e**2
-        return acc + jnp.sum(w[None] * (cap * e2 / (e2 + cap)), axis=1)
+        # the weighted sum over the chunk's pairs as a matrix-vector product: XLA:CPU's row
+        # reduction of this fusion ran ~2.3x slower than the fusion written out and a GEMV
+        return acc + jnp.dot(cap * e2 / (e2 + cap), w, precision=jax.lax.Precision.HIGHEST)
 
     n_chunks = (count + _PAIR_CHUNK - 1) // _PAIR_CHUNK
     return jax.lax.fori_loop(0, n_chunks, body, jnp.zeros(r.shape, dp.dtype))

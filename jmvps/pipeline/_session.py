@@ -28,9 +28,10 @@ Per stop ``t`` (all stages are the library's pure, jitted functions; this loop i
 Checkpoints: after every view the session writes what it needs to resume (per-view refined depth,
 normals, confidence, the pose used for integration, the corrected pose, the light pool, codes) as
 one ``.npz`` per view plus ``session.json``, each atomically (``os.replace``). The TSDF is not
-stored: :meth:`Session.resume` re-integrates the stored depths with the stored integration poses,
-which reproduces the volume exactly (integration is deterministic), so a killed run resumes to
-the same mesh.
+stored: :meth:`Session.resume` re-integrates the stored depths with the stored integration poses
+into a volume at the stored placement (origin, voxel size), which reproduces the volume bit for
+bit (integration is deterministic; with ``engine="step"`` too: the step's integration inside its
+program and the stand-alone one give the same voxels), so a killed run resumes to the same mesh.
 """
 
 from __future__ import annotations
@@ -796,6 +797,10 @@ class Session:
                                                       nominal=None if self._prev["nominal"] is None else np.asarray(self._prev["nominal"]).tolist()),
             edges=None if self._edges is None else {k: np.asarray(v).tolist() for k, v in self._edges._asdict().items()},
             e_logmean=self._e_logmean,
+            # the volume's placement as it is (float32 values, exact in JSON): the step places it
+            # in float32 inside its program, tsdf.init in float64, 1 ulp apart in the voxel size
+            volume_placement=None if self.volume is None else dict(
+                origin=np.asarray(self.volume.origin, np.float32).tolist(), voxel_size=float(np.asarray(self.volume.voxel_size))),
         )
         _atomic_write(d / "session.json", json.dumps(state))
 
@@ -829,6 +834,10 @@ class Session:
         fused = [r for r in s.results if r.fused]
         if fused:
             s.volume = s._init_volume(fused[0].depth, fused[0].depth > 0, s.integration_poses[0])
+            placed = state.get("volume_placement")
+            if placed is not None:  # the running volume's placement, bit for bit
+                s.volume = s.volume.replace(origin=jnp.asarray(placed["origin"], jnp.float32),
+                                            voxel_size=jnp.asarray(placed["voxel_size"], jnp.float32))
             for r, T in zip(fused, s.integration_poses):
                 s.volume = s._integrate(s.volume, r.depth, r.depth > 0, T, r.normals)
         if state["pool"] is not None:

@@ -109,8 +109,8 @@ def test_step_bad_input(capture, stepped):
 def test_session_on_the_step_and_resume(capture, models, stepped, tmp_path):
     """``Session`` with ``engine="step"`` runs the same program (no new compilation of the step:
     same static settings) and gives the step's poses exactly; killed after two views and
-    resumed from its checkpoint it ends with the same poses and volume as the uninterrupted run
-    (to float32 rounding)."""
+    resumed from its checkpoint it ends with the same poses and volume as the uninterrupted run,
+    bit for bit."""
     cap, gt = capture
     _, state, outs, _ = stepped
     cfg = dataclasses.replace(CONFIG, engine="step")
@@ -125,23 +125,23 @@ def test_session_on_the_step_and_resume(capture, models, stepped, tmp_path):
     b = pipeline.Session(cap.K, cap.image_size, cfg, models, checkpoint_dir=tmp_path / "b", led_positions=cap.led_positions)
     for v in cap.views[:2]:
         b.process(v)
+    killed_volume = np.asarray(b.volume.voxels)
     del b  # "killed"
     c = pipeline.Session.resume(tmp_path / "b", cap.K, cap.image_size, cfg, models, views=cap.views,
                                 led_positions=cap.led_positions)
     assert len(c.results) == 2
+    # the resumed session re-integrates the stored depths with the stand-alone jitted integration
+    # into a volume placed as the step placed it (the checkpoint's volume_placement; tsdf.init's
+    # float64 voxel size is 1 ulp from the step's float32 one, which moved the poses by 2e-6
+    # after the resume and by 1e-4 once the depth alignment's summation order changed)
+    np.testing.assert_array_equal(np.asarray(c.volume.voxels), killed_volume)
     for v in cap.views[2:]:
         c.process(v)
-    # the resumed session re-integrates the stored depths with the stand-alone jitted integration,
-    # which rounds differently from the same update inside the step's program (measured: poses
-    # differ by 2e-6 after the resume); the "stages" engine resumes bit for bit
-    # (tests/pipeline/test_pipeline_session.py)
     for r, q in zip(a.results, c.results):
         assert q.fused == r.fused and q.code == r.code
-        np.testing.assert_allclose(q.T_world_cam, r.T_world_cam, atol=2e-5)
-    # the same rounding moves a few voxels at depth discontinuities to a neighbouring pixel's depth
-    # (measured: 8 of 262144 voxels differ by more than 1e-3)
-    d = np.abs(np.asarray(c.volume.tsdf) - np.asarray(a.volume.tsdf))
-    assert np.mean(d > 1e-3) < 1e-4, np.mean(d > 1e-3)
+        np.testing.assert_array_equal(q.T_world_cam, r.T_world_cam)
+        np.testing.assert_array_equal(q.depth, r.depth)
+    np.testing.assert_array_equal(np.asarray(c.volume.voxels), np.asarray(a.volume.voxels))
 
 
 def test_engine_choice(capture, models):
