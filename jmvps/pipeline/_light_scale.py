@@ -137,30 +137,35 @@ def fixed_intensity_residual(images, lights: NearLights, mask, scale, *, stride:
 
 
 def light_depth_scale(images, lights: NearLights, mask, *, span: float = 0.12, num: int = 9, stride: int = 2,
-                      max_log: float = 0.15):
+                      max_log: float = 0.15, refine_num: int = 5):
     """``(scale, ok)``: the factor for ``lights.depth`` minimising :func:`fixed_intensity_residual`.
 
-    Two grids of ``num`` points (``1 +- span``, then two steps either side of the best point) and
-    a parabola through the last grid's minimum and its neighbours. Not ok (scale 1) without an
-    interior minimum or beyond ``exp(+-max_log)``. Traceable; ``2 num`` residual evaluations,
-    each grid's ``num`` in one pass over the packed mask pixels. Measured on the demo view (stride
+    A grid of ``num`` points (``1 +- span``), then ``refine_num`` points over one step either side
+    of its best point, and a parabola through the last grid's minimum and its neighbours. Not ok
+    (scale 1) without an interior minimum or beyond ``exp(+-max_log)``. Traceable; ``num +
+    refine_num`` residual evaluations, each grid in one pass over the packed mask pixels. The
+    second grid was ``num`` points over two steps either side (the same spacing, step / 2 with the
+    defaults): measured on 18 views x 3 depth factors each of the sculpture, the Stanford bunny and
+    spot with their true depth and intensities, the same errors where they are within 5 % (mean
+    0.07 / 0.55 / 1.62 %) and as many beyond (0 / 2 / 6 of 18; spot's worst 13.4 -> 15.3 %) for 18
+    -> 14 evaluations, 21.4 -> 17.9 ms on the demo view. Measured on the demo view (stride
     2, 42 % mask), the former full-grid ``lax.map`` of 18 evaluations and this back to back:
     195-218 -> 21-34 ms at load 2.5-3; scale equal to float rounding (3e-7), residual within 2.4e-7
     relative.
     """
     packed = _pack(images, lights, mask, stride, _DARK)  # (the mask pixels with depth > 0)
 
-    def grid_res(centre, half):
-        grid = centre + jnp.linspace(-half, half, num, dtype=jnp.float32)
+    def grid_res(centre, half, n):
+        grid = centre + jnp.linspace(-half, half, n, dtype=jnp.float32)
         res = _sums_over_chunks(grid, packed, lights, _COS_MIN, _OUTLIER)  # all candidates in one pass over the pixels
         return grid, jnp.where(jnp.isfinite(res), res, jnp.inf)
 
-    grid, res = grid_res(jnp.float32(1.0), jnp.float32(span))
+    grid, res = grid_res(jnp.float32(1.0), jnp.float32(span), num)
     i0 = jnp.argmin(res)
     interior = (i0 > 0) & (i0 < num - 1)
     step = jnp.float32(2.0 * span / (num - 1))
-    grid, res = grid_res(grid[i0], 2.0 * step)  # (step / 2 apart with num = 9)
-    i = jnp.clip(jnp.argmin(res), 1, num - 2)
+    grid, res = grid_res(grid[i0], step, refine_num)  # (step / 2 apart with refine_num = 5)
+    i = jnp.clip(jnp.argmin(res), 1, refine_num - 2)
     x1, h = grid[i], grid[1] - grid[0]
     y0, y1, y2 = res[i - 1], res[i], res[i + 1]
     curv = y0 - 2.0 * y1 + y2
@@ -170,4 +175,4 @@ def light_depth_scale(images, lights: NearLights, mask, *, span: float = 0.12, n
     return jnp.where(ok, scale, 1.0).astype(jnp.float32), ok
 
 
-light_depth_scale_jit = jax.jit(light_depth_scale, static_argnames=("span", "num", "stride", "max_log"))
+light_depth_scale_jit = jax.jit(light_depth_scale, static_argnames=("span", "num", "stride", "max_log", "refine_num"))

@@ -538,7 +538,13 @@ def _step_jit(params: StepParams, state: StepState, view: StepView):
             lights, log_e, e_logmean = _light_model(params, state, first & (i == 0), e_logmean, ints, depth_l, mask, images)
         if cfg.light_depth_scale != "off":  # the light vectors at the absolute depth (pooled intensities fixed)
             with jax.named_scope("light_scale"):
-                k_l, _ = light_depth_scale(images, lights, mask)
+                if cfg.light_depth_scale == "depth":
+                    # after the first pass the light depth is the last pass's refined depth, which
+                    # is already at this scale (measured on the default capture: passes 2 and 3
+                    # found 0.9990-1.0004): searched on the first pass only
+                    k_l = jax.lax.cond(i == 0, lambda: light_depth_scale(images, lights, mask)[0], lambda: jnp.float32(1.0))
+                else:
+                    k_l, _ = light_depth_scale(images, lights, mask)
             lights = lights._replace(depth=(k_l * lights.depth).astype(jnp.float32))
         with jax.named_scope("normals"):
             normals, conf = normals_mod.estimate_normals(
