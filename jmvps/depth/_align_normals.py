@@ -53,7 +53,11 @@ def _pair_cost(r, dp, pp, gg, ww, count, cap):
     candidates, with a reference), the former candidate-by-candidate ``lax.map`` over all slots
     and this back to back at load 4.7: 77 -> 37 ms CPU (chunks of 512-2048 slots within 3 ms of
     each other, 4096 slower). The summation order differs: the cost is flat at its minimum, so the
-    ratio moved by 3.5e-4 (120.427 -> 120.469), the depth by at most 6.7e-6 (relative)."""
+    ratio moved by 3.5e-4 (120.427 -> 120.469), the depth by at most 6.7e-6 (relative). Then each
+    chunk's weighted sum as a matrix-vector product (and 2048-slot chunks): the whole alignment
+    of a demo-size view (true depth as prior, 3 views, load ~1) 32 -> 18 ms, of which ~11 ms are
+    outside this loop (chunks of 512 / 1024 / 4096 slots: 24 / 23 / 21 ms); fitted ratios within
+    3e-3 relative (the summation order again)."""
     def body(i, acc):
         s0 = i * _PAIR_CHUNK
         d, p_, g, w = (jax.lax.dynamic_slice_in_dim(a, s0, _PAIR_CHUNK) for a in (dp, pp, gg, ww))
