@@ -306,14 +306,20 @@ def write_results(args=None):
     d = load("seeds")
     if d:
         rows = d["rows"]
-        body = _table(["object", "seed", "F-score", "precision", "recall", "Chamfer (mm)", "depth ARD", "normal MAE (deg)",
-                       "mean rotation (deg)", "registered", "median per view (s)", "whole run (s)"],
-                      [[r["object"], r["seed"], _f(r["fscore"]), _f(r["precision"]), _f(r["recall"]), _f(r["chamfer_mm"]),
+        body = _table(["object", "seed", "F-score", "F-score, ICP-refined alignment", "precision", "recall", "Chamfer (mm)",
+                       "depth ARD", "normal MAE (deg)", "mean rotation (deg)", "registered", "median per view (s)", "whole run (s)"],
+                      [[r["object"], r["seed"], _f(r["fscore"]), _f(r.get("fscore_icp")), _f(r["precision"]), _f(r["recall"]),
+                        _f(r["chamfer_mm"]),
                         _f(r["ard"], 4), _f(r.get("normal_mae_deg"), 2), _f(r.get("mean_rotation_deg"), 2),
                         f"{r['registered']}/{r['views'] - 1}", _f(r["per_view_median_s"], 2), _f(r["wall_s"], 0)] for r in rows])
         fs = [r["fscore"] for r in rows if r["fscore"] is not None]
         if fs:
             body += ["", f"F-score over the {len(fs)} runs: min {min(fs):.3f}, median {float(np.median(fs)):.3f}, max {max(fs):.3f}."]
+        fi = [r["fscore_icp"] for r in rows if r.get("fscore_icp") is not None]
+        if fi:
+            body += [f"After an ICP refinement of the trajectory alignment onto the ground truth (Tanks and Temples "
+                     f"style; the reconstruction itself unchanged): min {min(fi):.3f}, median {float(np.median(fi)):.3f}, "
+                     f"max {max(fi):.3f}."]
         lines += _section("Seeds — README's demo object (the headline figure's spread)", d, body)
     missing = [n for n in EXPERIMENTS if load(n) is None]
     if missing:
