@@ -62,6 +62,8 @@ def main(argv=None):
     ap.add_argument("--lights", nargs="+", default=["gt_distant", "gt_near", "near_plane", "predicted"])
     ap.add_argument("--led-counts", nargs="+", type=int, default=[8])
     ap.add_argument("--num-samples", type=int, default=10)
+    ap.add_argument("--rotations", type=int, default=None,
+                    help="test-time rotations of the networks (default: each network's own, the sparse net's 2)")
     ap.add_argument("--cnnps-pixels", type=int, default=500)
     ap.add_argument("--cnnps-lights", nargs="+", default=["gt_near"], help="light kinds CNN-PS is run with")
     ap.add_argument("--sparse-weights", default=None, help="directory with sparsenet.{msgpack,json} (default: the shipped weights)")
@@ -112,6 +114,8 @@ def main(argv=None):
                             extra = {"method": "sparse", "ls_gate": None} if method == "sparse_net" else {"method": method}
                             if extra["method"] == "sparse" and sparse_net is not None:
                                 extra["net"] = sparse_net
+                            if args.rotations is not None and extra["method"] != "least_squares":
+                                extra["rotations"] = args.rotations
                             n, conf = estimate_normals(view.images, lt, m, key=k, K=K, num_samples=args.num_samples, **extra)
                             dt = time.perf_counter() - t0
                             err = normal_angular_error(np.asarray(n)[m], gt.normals[m])
