@@ -11,8 +11,9 @@ Per stop ``t`` (all stages are the library's pure, jitted functions; this loop i
 4. refinement, paper Eq. 3 (:func:`jmvps.refine.refine_depth`, prior term scaled by
    ``RefineConfig.prior_scale``), alternating with the normals (the near-field light vectors
    depend on the depth); the first view's scale is reset to the stand-off; by default
-   (``PipelineConfig.light_depth_scale="depth"``) every pass puts the light depth and the refined
-   depth at the absolute scale the LED ring's images give (:mod:`jmvps.pipeline._light_scale`);
+   (``PipelineConfig.light_depth_scale="depth"``) every pass puts the refined depth, and the
+   first pass the light depth, at the absolute scale the LED ring's images give
+   (:mod:`jmvps.pipeline._light_scale`; the later passes' light depth is the refined one);
 5. pose: frame-to-model ICP initialised from odometry (rigid by default; sim(3) with
    ``IcpConfig.estimate_scale`` when the depth is known only up to scale), with the feature
    fallback (:func:`jmvps.register.register_view`); optionally the depth scale from the
@@ -330,7 +331,11 @@ class Session:
             t0 = time.perf_counter()
             light_model, centre, log_e = self._light_model(dirs, ints, depth_for_lights, mask, images)
             near = isinstance(light_model, normals_mod.NearLights)
-            if cfg.light_depth_scale != "off" and near:  # the light vectors at the absolute depth
+            # the light vectors at the absolute depth; after the first pass the light depth is the
+            # last pass's refined depth, already put at that scale with light_depth_scale="depth"
+            # (passes 2 and 3 found 0.9990-1.0004 on the default capture): not searched again
+            rescaled = it > 0 and cfg.light_depth_scale == "depth" and cfg.refine_mode != "prior_only"
+            if cfg.light_depth_scale != "off" and near and not rescaled:
                 k_l, _ = light_depth_scale_jit(jnp.asarray(images, jnp.float32), light_model, jnp.asarray(mask))
                 light_model = light_model._replace(depth=(k_l * light_model.depth).astype(jnp.float32))
             if cfg.drop_edge_islands and islands is None:

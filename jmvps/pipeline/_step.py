@@ -6,8 +6,8 @@ positions of the rig, intensities self-calibrated from the images and pooled); n
 MC-dropout confidence; the depth prior on the median image and its metric alignment (first view:
 the stand-off and the normals; later views: the model rendered at the predicted pose); the
 refinement of paper Eq. 3, alternating with the normals (the near-field light vectors depend on
-the depth; by default every pass at the absolute scale of the LED cue,
-``PipelineConfig.light_depth_scale``); frame-to-model ICP from the odometry prediction (rigid by
+the depth; by default every pass's refined depth and the first pass's light depth at the
+absolute scale of the LED cue, ``PipelineConfig.light_depth_scale``); frame-to-model ICP from the odometry prediction (rigid by
 default, sim(3) with ``IcpConfig.estimate_scale``), optionally the depth scale from the
 inverse-square law and a rigid ICP; and the TSDF integration of a registered view. It is the
 per-view part of :class:`jmvps.pipeline.Session` with the same stages and settings
@@ -538,10 +538,10 @@ def _step_jit(params: StepParams, state: StepState, view: StepView):
             lights, log_e, e_logmean = _light_model(params, state, first & (i == 0), e_logmean, ints, depth_l, mask, images)
         if cfg.light_depth_scale != "off":  # the light vectors at the absolute depth (pooled intensities fixed)
             with jax.named_scope("light_scale"):
-                if cfg.light_depth_scale == "depth":
+                if cfg.light_depth_scale == "depth" and cfg.refine_mode != "prior_only":
                     # after the first pass the light depth is the last pass's refined depth, which
                     # is already at this scale (measured on the default capture: passes 2 and 3
-                    # found 0.9990-1.0004): searched on the first pass only
+                    # found 0.9990-1.0004): searched on the first pass only (as the Session)
                     k_l = jax.lax.cond(i == 0, lambda: light_depth_scale(images, lights, mask)[0], lambda: jnp.float32(1.0))
                 else:
                     k_l, _ = light_depth_scale(images, lights, mask)
