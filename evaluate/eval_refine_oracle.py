@@ -10,8 +10,9 @@ combination of
 
 - normals: the run's (with its confidence) or the true ones (confidence 1),
 - prior: the run's network prior or the true depth,
-- cuts: none (the pipeline) or the true occluding edges (neighbours whose true depths differ by
-  more than ``--jump`` in log depth, left out of the normal term; ``refine_depth(cuts=)``).
+- cuts: none (the pipeline), the true occluding edges (neighbours whose true depths differ by
+  more than ``--jump`` in log depth, left out of the normal term; ``refine_depth(cuts=)``) or the
+  edges the LED ring's cast shadows show (``jmvps.refine.shadow_edges`` on the view's images).
 
 Printed per combination: the depth error after the view's median scale, RMS and median absolute
 (mm, over the view's mask), and the RMS left after a plane fitted to the error. Written as JSON
@@ -86,19 +87,25 @@ def main(argv=None):
         prior = z["prior_depth"].astype(np.float32)
         mask = np.asarray(cap.views[j].mask) & (prior > 0)
         cuts, n_cuts = true_cuts(g.depth, mask, args.jump)
+        sh, sv = refine.shadow_edges(jnp.asarray(cap.views[j].images, jnp.float32), jnp.asarray(mask),
+                                     jnp.asarray(cap.led_positions, jnp.float32), jnp.asarray(K))
+        shadow = np.asarray(refine.pair_cuts(sh, sv))
+        all_cuts = {"none": None, "true": cuts, "shadow": shadow}
         row = dict(view=j, true_cut_pairs=n_cuts, stored=depth_errors(z["depth"].astype(np.float64), g.depth, g.mask, rays))
+        row["shadow_cut_pairs"] = int(shadow.sum())
         print(f"view {j}: the run's refined depth: rms {row['stored']['rms_mm']:.2f} mm, median |e| "
-              f"{row['stored']['median_abs_mm']:.2f} mm ({n_cuts} true edge pairs)", flush=True)
+              f"{row['stored']['median_abs_mm']:.2f} mm ({n_cuts} true edge pairs, {int(shadow.sum())} shadow-edge pairs)",
+              flush=True)
         normals = {"run": (z["normals"], z["confidence"]), "true": (g.normals, np.ones(mask.shape))}
         priors = {"network": prior, "true": np.where(mask, g.depth, 1.0)}
-        for (nk, (N, C)), (pk, P), ck_name in itertools.product(normals.items(), priors.items(), ("none", "true")):
+        for (nk, (N, C)), (pk, P), ck_name in itertools.product(normals.items(), priors.items(), all_cuts):
             out = refine.refine_depth(jnp.asarray(np.where(mask, P, 1.0), jnp.float32), jnp.asarray(N, jnp.float32),
                                       jnp.asarray(C, jnp.float32), jnp.asarray(mask), jnp.asarray(K), config=DEFAULT_REFINE,
-                                      cuts=None if ck_name == "none" else cuts)
+                                      cuts=all_cuts[ck_name])
             D = np.where(mask, np.asarray(out.depth, np.float64), 0.0)
             e = depth_errors(D, g.depth, g.mask, rays)
             row[f"normals={nk},prior={pk},cuts={ck_name}"] = e
-            print(f"   normals {nk:>4}, prior {pk:>7}, cuts {ck_name:>4}: rms {e['rms_mm']:6.2f} mm, median |e| "
+            print(f"   normals {nk:>4}, prior {pk:>7}, cuts {ck_name:>6}: rms {e['rms_mm']:6.2f} mm, median |e| "
                   f"{e['median_abs_mm']:.2f} mm, after a plane {e['rms_after_plane_mm']:.2f} mm", flush=True)
         rows.append(row)
     if args.out is not None:
