@@ -321,7 +321,16 @@ def refine_depth(depth_prior, normals, confidence, mask, K, config: RefineConfig
             cuts the Stanford bunny's 36-view reconstruction did not improve (F 0.142 -> 0.136
             with the depth network's prior, 0.139 either way with the true inverse depth as the
             prior; its depth errors come from normals integrated along thin parts, not from
-            pairs across the cut edges).
+            pairs across the cut edges). Known issue (measured, bunny view 30 of a 36-view run,
+            true normals with confidence 1, the true depth as prior, the LED ring's cuts): the
+            default multigrid-preconditioned CG reported success (relative residual 8e-6) with
+            a cut-off region at 2.3e6 m, held only by the prior's floor weight
+            (``prior_scale * confidence_floor``); ``SolverConfig(preconditioner="jacobi")`` (930
+            CG steps instead of 108) and ``method="lbfgs"`` solved it (largest depth 0.12 m).
+            Check the result, or use one of those, with cuts until the multigrid handles them.
+            (``evaluate/eval_refine_oracle.py`` measures what cuts would give: with the true
+            occluding edges the bunny's per-view error falls from 3.8-11 mm to 0.2-0.9 mm RMS
+            when the prior is right.)
 
     Returns:
         :class:`RefineResult` (depth 0 outside the mask).
