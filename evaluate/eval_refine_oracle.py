@@ -64,7 +64,8 @@ def main(argv=None):
     ap.add_argument("--views", type=int, nargs="+", default=[0, 5, 30])
     ap.add_argument("--num-views", type=int, default=36, help="views of the simulated capture (as the run)")
     ap.add_argument("--size", type=int, default=250)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0,
+                    help="the run's --seed (as the CLI's, it also draws a procedural object's shape)")
     ap.add_argument("--meshes", default=et.MESH_DIR)
     ap.add_argument("--jump", type=float, default=0.02, help="log-depth step between neighbours that counts as an edge")
     ap.add_argument("--out", type=pathlib.Path, default=None)
