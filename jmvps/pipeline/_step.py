@@ -11,8 +11,8 @@ absolute scale of the LED cue, ``PipelineConfig.light_depth_scale``); frame-to-m
 the odometry prediction (rigid by default, sim(3) with ``IcpConfig.estimate_scale``), optionally
 the depth scale from the inverse-square law and a rigid ICP; and the TSDF integration of a
 registered view. It is the per-view part of :class:`jmvps.pipeline.Session` with the same stages
-and settings (:class:`PipelineConfig`), with three differences, all host-side policy that cannot live in one
-compiled program: no feature-matching fallback when ICP fails (the view is reported by
+and settings (:class:`PipelineConfig`), with three differences, all host-side policy that
+cannot live in one compiled program: no feature-matching fallback when ICP fails (the view is reported by
 ``out.code`` and not fused; a caller may retry it on the host), no drift correction (a pose
 graph over the views so far; :class:`Session` runs it between steps) and no checkpoint.
 
