@@ -329,7 +329,15 @@ class Session:
         # depend on the depth): 3 passes bring the ARD from ~0.06 to ~0.011 on the sculpture
         for it in range(max(1, cfg.light_iterations) + (1 if first else 0)):
             t0 = time.perf_counter()
-            light_model, centre, log_e = self._light_model(dirs, ints, depth_for_lights, mask, images)
+            # a later view calibrates the LED intensities and searches its refined depth's absolute
+            # scale on the first pass only; the later pass reuses both (as jmvps.step)
+            fresh = first or it == 0
+            if fresh or not (near and cfg.calibrate_intensities and self.led_positions is not None):
+                light_model, centre, log_e = self._light_model(dirs, ints, depth_for_lights, mask, images)
+            else:
+                d = np.where(mask, depth_for_lights, 0.0)
+                light_model = light_model._replace(depth=jnp.asarray(d, jnp.float32))
+                centre = lights_mod.object_centre(d, self.K)
             near = isinstance(light_model, normals_mod.NearLights)
             # the light vectors at the absolute depth; after the first pass the light depth is the
             # last pass's refined depth, already put at that scale with light_depth_scale="depth"
@@ -360,8 +368,9 @@ class Session:
                 # prior's scale: put the object's centre back at the stand-off
                 refined = self._standoff_scale(refined, np.asarray(normals), mask) * refined
             if cfg.light_depth_scale == "depth" and near and cfg.refine_mode != "prior_only":
-                k_d, _ = light_depth_scale_jit(jnp.asarray(images, jnp.float32),
-                                               light_model._replace(depth=jnp.asarray(refined, jnp.float32)), jnp.asarray(mask))
+                if fresh:
+                    k_d, _ = light_depth_scale_jit(jnp.asarray(images, jnp.float32),
+                                                   light_model._replace(depth=jnp.asarray(refined, jnp.float32)), jnp.asarray(mask))
                 refined = (np.float32(k_d) * refined).astype(np.float32)
             timings["refine"] += time.perf_counter() - t0
             depth_for_lights = refined

@@ -533,9 +533,19 @@ def _step_jit(params: StepParams, state: StepState, view: StepView):
             islands = refine.shadow_edge_islands(images, mask, params.led_positions, K)
 
     def one_pass(i, carry):
-        depth_l, prior, _, _, _, e_logmean, _ = carry
+        depth_l, prior, _, _, log_e_prev, e_logmean, e_prev, k_prev = carry
+        # a later stop calibrates the LED intensities and searches the refined depth's absolute
+        # scale on its first pass only: the later pass reuses both (see _reuse_pass)
+        fresh = first | (i == 0)
         with jax.named_scope("light_model"):
-            lights, log_e, e_logmean = _light_model(params, state, first & (i == 0), e_logmean, ints, depth_l, mask, images)
+            def calibrated():
+                return _light_model(params, state, first & (i == 0), e_logmean, ints, depth_l, mask, images)
+
+            def reused():
+                d = jnp.where(mask, depth_l, 0.0)
+                return (normals_mod.NearLights(params.led_positions, e_prev, jnp.float32(cfg.led_mu), d, params.K,
+                                               jnp.float32(cfg.standoff)), log_e_prev, e_logmean)
+            lights, log_e, e_logmean = jax.lax.cond(fresh, calibrated, reused) if cfg.calibrate_intensities else calibrated()
         if cfg.light_depth_scale != "off":  # the light vectors at the absolute depth (pooled intensities fixed)
             with jax.named_scope("light_scale"):
                 if cfg.light_depth_scale == "depth" and cfg.refine_mode != "prior_only":
@@ -566,16 +576,19 @@ def _step_jit(params: StepParams, state: StepState, view: StepView):
             refined = jnp.where(first, s * refined, refined)
         if cfg.light_depth_scale == "depth" and cfg.refine_mode != "prior_only":
             with jax.named_scope("depth_scale"):
-                k_d, _ = light_depth_scale(images, lights._replace(depth=refined), mask)
+                k_d = jax.lax.cond(fresh, lambda: light_depth_scale(images, lights._replace(depth=refined), mask)[0],
+                                   lambda: k_prev)
             refined = (k_d * refined).astype(jnp.float32)
-        return refined, prior, normals, conf, log_e, e_logmean, lights.intensities
+        else:
+            k_d = k_prev
+        return refined, prior, normals, conf, log_e, e_logmean, lights.intensities, k_d
 
     H, W = st.image_size
     L = st.num_lights
     init = (depth_for_lights, prior_depth, jnp.zeros((H, W, 3), jnp.float32), jnp.zeros((H, W), jnp.float32),
-            jnp.zeros((L,), jnp.float32), state.e_logmean, jnp.ones((L,), jnp.float32))
+            jnp.zeros((L,), jnp.float32), state.e_logmean, jnp.ones((L,), jnp.float32), jnp.float32(1.0))
     n_pass = passes + first.astype(jnp.int32)
-    refined, prior_depth, normals, conf, log_e, e_logmean, e_used = jax.lax.fori_loop(0, n_pass, one_pass, init)
+    refined, prior_depth, normals, conf, log_e, e_logmean, e_used, _ = jax.lax.fori_loop(0, n_pass, one_pass, init)
     # the light model of the last pass (its depth is replaced wherever it is used below)
     lights = normals_mod.NearLights(params.led_positions, e_used, jnp.float32(cfg.led_mu), refined, K,
                                     jnp.float32(cfg.standoff))
