@@ -14,7 +14,7 @@ Experiments (paper table / figure):
   sliding-window pose graph), ours + MVR (global correction at the end), with Table 2's timing per
   object and per frame and Fig. 4 / Appendix C's per-frame pose errors;
 - ``table4``: predicted (LCNet, pooled) vs ground-truth lights, Chamfer and F per object;
-- ``table5``: 0-3 uncontrolled external lights;
+- ``table5``: 0-3 uncontrolled external lights, without and with a dark frame per stop;
 - ``table6``: 3-8 LEDs fired;
 - ``fig6a``: fusing the refined depths vs the raw aligned priors (``refine_mode="prior_only"``);
 - ``fig6b``: smooth / square / zigzag trajectories;
@@ -209,7 +209,10 @@ def run_table4(args):
 
 
 def run_table5(args):
-    _ablation("table5", args, [(f"external={k}", dict(external_lights=k), {}) for k in range(4)])
+    # the paper's setting (the LED images only), then the same captures with a dark frame per
+    # stop (every LED off), which the pipeline subtracts (jmvps.io.led_images)
+    _ablation("table5", args, [(f"external={k}", dict(external_lights=k), {}) for k in range(4)]
+              + [(f"external={k}, dark frame", dict(external_lights=k, dark_frame=True), {}) for k in range(1, 4)])
 
 
 def run_table6(args):

@@ -106,6 +106,12 @@ def _add_simulate(subparsers) -> None:
         help="world-fixed external lights, the paper's uncontrolled illumination (default: 0)",
     )
     parser.add_argument(
+        "--dark-frame",
+        action="store_true",
+        help="also capture one image per stop with every LED off (views/NNN/ambient.png); "
+        "reconstruct subtracts it from the LED images",
+    )
+    parser.add_argument(
         "--material",
         metavar="PRESET",
         choices=sorted(MATERIAL_PRESETS),
@@ -155,6 +161,7 @@ def _simulate_config(args):
         led_ids=select_leds(args.leds, ring.num_leds),
         material=args.material,
         external_lights=args.external_lights,
+        dark_frame=args.dark_frame,
     )
 
 

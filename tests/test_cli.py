@@ -28,6 +28,7 @@ def test_help_lists_commands(capsys):
         "--trajectory",
         "--leds",
         "--external-lights",
+        "--dark-frame",
         "--material",
         "--seed",
         "--out",
@@ -93,6 +94,17 @@ def test_simulate_tiny(tmp_path, capsys):
         np.testing.assert_array_equal(b.T_world_cam_nominal, a.T_world_cam_nominal)
     np.testing.assert_array_equal(gt.views[1].depth, expected_gt.views[1].depth)
     assert capture.meta["exposure"] == pytest.approx(expected.meta["exposure"])
+
+
+def test_simulate_dark_frame(tmp_path):
+    out = tmp_path / "cap"
+    assert main(["simulate", "--object", "sphere", "--external-lights", "1", "--dark-frame", "--out", str(out)] + TINY) == 0
+    capture = read_capture(out)
+    for v in capture.views:
+        assert (out / "views" / v.name / "ambient.png").is_file()
+        assert v.ambient.shape == (40, 48) and v.ambient[v.mask].mean() > 1e-3  # the external light, alone
+    plain = main(["simulate", "--object", "sphere", "--out", str(tmp_path / "plain")] + TINY)
+    assert plain == 0 and all(v.ambient is None for v in read_capture(tmp_path / "plain").views)
 
 
 def test_simulate_refuses_existing_output_then_overwrites(tmp_path, capsys):

@@ -17,7 +17,7 @@ from ._capture import (
 from ._diligent import DILIGENT_MV_NUM_LIGHTS, read_diligent_mv, read_diligent_mv_ground_truth
 from ._errors import CaptureFormatError, ViewError
 from ._manifest import CAPTURE_FORMAT, CAPTURE_FORMAT_VERSION, CaptureManifest, ViewEntry, read_manifest
-from ._types import Capture, CaptureView, GroundTruth, ViewGroundTruth
+from ._types import Capture, CaptureView, GroundTruth, ViewGroundTruth, led_images
 
 __all__ = [
     "CAPTURE_FORMAT",
@@ -33,6 +33,7 @@ __all__ = [
     "ViewError",
     "ViewGroundTruth",
     "iter_views",
+    "led_images",
     "read_capture",
     "read_diligent_mv",
     "read_diligent_mv_ground_truth",

@@ -54,6 +54,7 @@ __all__ = [
 _log = logging.getLogger(__name__)
 
 MASK_FILE = "mask.png"
+AMBIENT_FILE = "ambient.png"  # the dark frame (every LED off), when the view has one
 GT_MESH_FILE = "mesh.ply"
 OnError = Literal["raise", "skip"]
 
@@ -217,6 +218,11 @@ class CaptureWriter:
             raise ValueError(
                 f"view {name!r}: mask is empty (the object is not in view); a capture view needs object pixels"
             )
+        ambient = None
+        if view.ambient is not None:
+            ambient = np.asarray(view.ambient)
+            if ambient.shape != (H, W):
+                raise ValueError(f"view {name!r}: ambient (dark frame) must have shape {(H, W)}, got {ambient.shape}")
         pose = None
         if view.T_world_cam_nominal is not None:
             pose = check_rigid(view.T_world_cam_nominal, name=f"view {name!r} T_world_cam_nominal")
@@ -230,14 +236,16 @@ class CaptureWriter:
             _write_bytes(os.path.join(folder, file), encode_radiance_png(image, f"view {name!r} LED {led_id}"))
             files.append(file)
         _write_bytes(os.path.join(folder, MASK_FILE), encode_mask_png(mask))
-        self._views.append(
-            {
-                "name": name,
-                "images": files,
-                "mask": MASK_FILE,
-                "T_world_cam_nominal": None if pose is None else pose.tolist(),
-            }
-        )
+        entry = {
+            "name": name,
+            "images": files,
+            "mask": MASK_FILE,
+            "T_world_cam_nominal": None if pose is None else pose.tolist(),
+        }
+        if ambient is not None:
+            _write_bytes(os.path.join(folder, AMBIENT_FILE), encode_radiance_png(ambient, f"view {name!r} ambient"))
+            entry["ambient"] = AMBIENT_FILE
+        self._views.append(entry)
         self._names.add(name)
         if gt_entry is not None:
             self._gt_views.append(gt_entry)
@@ -463,7 +471,11 @@ def read_view(capture: str | os.PathLike | CaptureManifest, name: str) -> Captur
         [read_radiance_png(os.path.join(folder, f), manifest.image_size, view=entry.name) for f in entry.images]
     )
     mask = read_mask_png(os.path.join(folder, entry.mask), manifest.image_size, view=entry.name)
-    return CaptureView(name=entry.name, images=images, mask=mask, T_world_cam_nominal=entry.T_world_cam_nominal)
+    ambient = None
+    if entry.ambient is not None:
+        ambient = read_radiance_png(os.path.join(folder, entry.ambient), manifest.image_size, view=entry.name)
+    return CaptureView(name=entry.name, images=images, mask=mask, T_world_cam_nominal=entry.T_world_cam_nominal,
+                       ambient=ambient)
 
 
 def iter_views(

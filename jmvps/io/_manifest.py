@@ -60,12 +60,14 @@ class ViewEntry:
         images: file names (in ``views/<name>/``) of the LED images, in ``led_ids`` order.
         mask: file name of the mask in ``views/<name>/``.
         T_world_cam_nominal: ``(4, 4)`` float64 nominal (odometry) pose, or None.
+        ambient: file name of the dark frame (every LED off) in ``views/<name>/``, or None.
     """
 
     name: str
     images: tuple[str, ...]
     mask: str
     T_world_cam_nominal: Optional[np.ndarray] = None
+    ambient: Optional[str] = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -361,6 +363,8 @@ def read_manifest(capture_dir: str | os.PathLike) -> CaptureManifest:
         try:
             images = tuple(check_file_name(f, f"{where}.images[{j}]") for j, f in enumerate(images))
             mask = check_file_name(r.get(raw, "mask", where), f"{where}.mask")
+            ambient = r.get(raw, "ambient", where, required=False)
+            ambient = None if ambient is None else check_file_name(ambient, f"{where}.ambient")
         except ValueError as error:
             raise r.fail("", str(error)) from None
         raw_pose = r.get(raw, "T_world_cam_nominal", where, required=False)
@@ -371,7 +375,7 @@ def read_manifest(capture_dir: str | os.PathLike) -> CaptureManifest:
                 check_rigid(pose, name="T_world_cam_nominal")
             except ValueError as error:
                 raise r.fail(f"{where} (view {name!r})", str(error)) from None
-        views.append(ViewEntry(name=name, images=images, mask=mask, T_world_cam_nominal=pose))
+        views.append(ViewEntry(name=name, images=images, mask=mask, T_world_cam_nominal=pose, ambient=ambient))
 
     return CaptureManifest(
         root=root,

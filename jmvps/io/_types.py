@@ -14,7 +14,7 @@ from typing import Any, Optional
 
 import numpy as np
 
-__all__ = ["CaptureView", "Capture", "ViewGroundTruth", "GroundTruth"]
+__all__ = ["CaptureView", "Capture", "ViewGroundTruth", "GroundTruth", "led_images"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -26,12 +26,33 @@ class CaptureView:
         images: ``(L, H, W)`` float32 linear radiance in [0, 1], one image per LED.
         mask: ``(H, W)`` bool object mask.
         T_world_cam_nominal: ``(4, 4)`` pose the robot believes it is at (odometry), or None.
+        ambient: ``(H, W)`` float32 dark frame, or None: the same exposure with every LED off,
+            i.e. what uncontrolled (room) light alone adds to each LED image. The pipeline
+            subtracts it (:func:`led_images`).
     """
 
     name: str
     images: np.ndarray
     mask: np.ndarray
     T_world_cam_nominal: Optional[np.ndarray] = None
+    ambient: Optional[np.ndarray] = None
+
+
+def led_images(view: CaptureView) -> np.ndarray:
+    """The LEDs' own images of ``view``: ``images - ambient`` clipped at 0 when the view has a dark
+    frame (the room light is the same in every image of a stop, so it cancels), else ``images``.
+    ``(L, H, W)`` float32.
+
+    Raises:
+        ValueError: a dark frame whose shape is not the images' ``(H, W)``.
+    """
+    images = np.asarray(view.images, np.float32)
+    if view.ambient is None:
+        return images
+    ambient = np.asarray(view.ambient, np.float32)
+    if ambient.shape != images.shape[1:]:
+        raise ValueError(f"view {view.name!r}: ambient (dark frame) must have shape {images.shape[1:]}, got {ambient.shape}")
+    return np.maximum(images - ambient[None], 0.0)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -53,7 +53,7 @@ from .. import lights as lights_mod
 from .. import normals as normals_mod
 from .. import posegraph, refine, register, tsdf
 from ..geometry import check_intrinsics
-from ..io import CaptureView, ViewGroundTruth
+from ..io import CaptureView, ViewGroundTruth, led_images
 from ._compiles import CompileCounter
 from ._config import PipelineConfig
 from ._models import Models
@@ -176,7 +176,10 @@ class Session:
         return cfg.engine == "step" or (not _step.unsupported_settings(cfg) and self.led_positions is not None)
 
     def _validated(self, view: CaptureView):
-        images = np.asarray(view.images, np.float32)
+        try:
+            images = led_images(view)  # a view's dark frame subtracted
+        except ValueError as error:
+            raise InvalidViewError(str(error)) from None
         mask = np.asarray(view.mask, bool)
         if images.ndim != 3 or images.shape[1:] != self.image_size:
             raise InvalidViewError(f"view {view.name}: images must be (L, {self.image_size[0]}, {self.image_size[1]}), got {images.shape}")
@@ -861,7 +864,7 @@ class Session:
             r = s.results[state["prev"]["index"]]
             image = None
             if views is not None:
-                image = np.median(np.asarray(views[r.index].images, np.float32), axis=0)
+                image = np.median(led_images(views[r.index]), axis=0)
             nominal = state["prev"]["nominal"]
             with np.load(d / "views" / f"{r.index:03d}.npz") as z:
                 albedo = z["albedo"] if "albedo" in z.files and z["albedo"].size else None

@@ -48,6 +48,7 @@ from .. import refine, register, tsdf
 from ._light_scale import light_depth_scale
 from ..depth._order import _masked_median
 from ..geometry import backproject, check_intrinsics
+from ..io import led_images
 from ..normals._least_squares import solve_sym3
 from ._config import PipelineConfig
 from ._models import Models, load_models
@@ -128,9 +129,9 @@ class StepView(NamedTuple):
 
     @classmethod
     def from_view(cls, view) -> "StepView":
-        """From a :class:`jmvps.io.CaptureView`."""
+        """From a :class:`jmvps.io.CaptureView` (its dark frame subtracted, :func:`jmvps.io.led_images`)."""
         nominal = view.T_world_cam_nominal
-        return cls(jnp.asarray(view.images, jnp.float32), jnp.asarray(view.mask, bool),
+        return cls(jnp.asarray(led_images(view)), jnp.asarray(view.mask, bool),
                    jnp.asarray(np.eye(4) if nominal is None else nominal, jnp.float32), jnp.asarray(nominal is not None))
 
 

@@ -49,6 +49,9 @@ class SimConfig:
         external_lights: number of world-fixed distant lights (paper's "uncontrolled
             illumination" ablation uses 0-3), random directions above the object.
         external_intensity: range of their irradiance, relative to the nominal LED.
+        dark_frame: also capture, at every stop, one image with every LED off (same exposure and
+            sensor noise): ``CaptureView.ambient``, the external lights alone, which the pipeline
+            subtracts from the LED images (``jmvps.io.led_images``).
         shadows: cast shadow rays.
         read_noise: sensor read-noise std, fraction of full scale.
         full_well: electrons at full scale for Poisson shot noise (Gaussian approximation,
@@ -79,6 +82,7 @@ class SimConfig:
     material: Union[str, Material] = "matte"
     external_lights: int = 0
     external_intensity: tuple[float, float] = (0.2, 0.5)
+    dark_frame: bool = False
     shadows: bool = True
     read_noise: float = 1e-3
     full_well: float = 20000.0
@@ -248,9 +252,20 @@ def _simulate(mesh, config: SimConfig, seed: int) -> Iterator[tuple[CaptureView,
             full_well=config.full_well,
             bit_depth=config.bit_depth,
         )
+        ambient = None
+        if config.dark_frame:
+            ambient = apply_sensor(
+                view.external,
+                exposure,
+                np.random.default_rng([seed, 4, index]),
+                read_noise=config.read_noise,
+                full_well=config.full_well,
+                bit_depth=config.bit_depth,
+            )
         centre_cam = np.linalg.solve(T, np.array([0.0, 0.0, 0.0, 1.0]))[:3]
         directions, irradiance = led_irradiance(positions, intensities, config.ring.mu, centre_cam[None])
-        capture_view = CaptureView(name=f"{index:03d}", images=images, mask=view.mask, T_world_cam_nominal=nominal[index])
+        capture_view = CaptureView(name=f"{index:03d}", images=images, mask=view.mask, T_world_cam_nominal=nominal[index],
+                                   ambient=ambient)
         gt = ViewGroundTruth(
             T_world_cam=T,
             depth=view.depth,

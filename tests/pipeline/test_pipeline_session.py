@@ -135,7 +135,23 @@ def test_session_rejects_bad_views(tiny_capture):
         s.process(dataclasses.replace(v, mask=np.zeros_like(v.mask)), gt.views[0])
     with pytest.raises(ValueError, match="images must be"):
         s.process(dataclasses.replace(v, images=v.images[:, :10]), gt.views[0])
+    with pytest.raises(ValueError, match=r"ambient \(dark frame\) must have shape \(64, 72\), got \(72, 64\)"):
+        s.process(dataclasses.replace(v, ambient=np.zeros((72, 64), np.float32)), gt.views[0])
     assert s.results == []
+
+
+def test_dark_frame_is_subtracted(tiny_capture):
+    capture, gt = tiny_capture
+    v = capture.views[0]
+    rng = np.random.default_rng(0)
+    room = (0.2 * rng.random(v.mask.shape) * v.mask).astype(np.float32)
+    with_room = dataclasses.replace(v, images=v.images + room[None], ambient=room)
+    a = pipeline.Session(capture.K, capture.image_size, CONFIG).process(with_room, gt.views[0])
+    b = pipeline.Session(capture.K, capture.image_size, CONFIG).process(v, gt.views[0])
+    np.testing.assert_allclose(a.depth, b.depth, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(a.normals, b.normals, rtol=0, atol=1e-4)
+    # the step's input too
+    np.testing.assert_allclose(np.asarray(pipeline.StepView.from_view(with_room).images), v.images, rtol=0, atol=1e-6)
 
 
 def test_failed_registration_is_reported_and_not_fused(tiny_capture):

@@ -122,6 +122,24 @@ def test_external_lights_brighten_every_image(blob):
     assert len(lit.meta["external_lights"]) == 2
 
 
+def test_dark_frame_cancels_the_external_lights(blob):
+    from jmvps.io import led_images
+
+    clean = dataclasses.replace(SMALL, num_stops=2, read_noise=0.0, full_well=0.0, exposure=2e-2, material="lambertian")
+    base, _ = simulate_capture(blob, clean)
+    assert all(v.ambient is None for v in base.views)  # off by default
+    lit, _ = simulate_capture(blob, dataclasses.replace(clean, external_lights=2, dark_frame=True))
+    for b, v in zip(base.views, lit.views):
+        m = v.mask
+        assert v.ambient.shape == m.shape and v.ambient.dtype == np.float32
+        assert v.ambient[m].mean() > 1e-3 and np.all(v.ambient[~m] == 0.0)  # the room light on the object only
+        # noiseless: LED image = own light + room light, each quantised once
+        assert np.abs(led_images(v) - b.images).max() <= 1.5 / 65535
+    noisy, _ = simulate_capture(blob, dataclasses.replace(SMALL, num_stops=1, dark_frame=True))
+    amb = noisy.views[0].ambient
+    assert 0.5e-3 < amb.std() < 2e-3  # no external light: read noise (1e-3) only, clipped at 0
+
+
 def test_sensor_model():
     rng = np.random.default_rng(0)
     x = np.full((200, 200), 0.5)
