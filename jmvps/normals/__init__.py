@@ -5,6 +5,7 @@ One interface, :func:`estimate_normals`, over three estimators: robust least squ
 network of our own (the default). Light models: :class:`DistantLights`, :class:`NearLights`.
 """
 
+from ._ambient import estimate_ambient, subtract_ambient
 from ._calibrate import IntensityCalibration, calibrate_intensities
 from ._data import ObservationBatch, TrainDataConfig, sample_observations
 from ._dropout import DropoutContext, angle_between, dropout_keep_mask, hash_bits, mc_summary, spread_to_confidence
@@ -39,6 +40,7 @@ __all__ = [
     "check_lights",
     "default_data_config",
     "dropout_keep_mask",
+    "estimate_ambient",
     "estimate_normals",
     "estimate_normals_pixels",
     "hash_bits",
@@ -55,6 +57,7 @@ __all__ = [
     "save_pretrained",
     "sparse_features",
     "spread_to_confidence",
+    "subtract_ambient",
     "train_network",
     "validate_network",
     "view_rotations",
