@@ -244,24 +244,14 @@ def _simulate(mesh, config: SimConfig, seed: int) -> Iterator[tuple[CaptureView,
         )
         if exposure is None:
             exposure = auto_exposure(view.radiance, view.mask, config.exposure_percentile, config.exposure_target)
-        images = apply_sensor(
-            view.radiance,
-            exposure,
-            np.random.default_rng([seed, 3, index]),
-            read_noise=config.read_noise,
-            full_well=config.full_well,
-            bit_depth=config.bit_depth,
-        )
-        ambient = None
-        if config.dark_frame:
-            ambient = apply_sensor(
-                view.external,
-                exposure,
-                np.random.default_rng([seed, 4, index]),
-                read_noise=config.read_noise,
-                full_well=config.full_well,
-                bit_depth=config.bit_depth,
-            )
+
+        def sensor(radiance, stream: int):
+            return apply_sensor(radiance, exposure, np.random.default_rng([seed, stream, index]), read_noise=config.read_noise,
+                                full_well=config.full_well, bit_depth=config.bit_depth)
+
+        images = sensor(view.radiance, 3)
+        # the dark frame: same exposure, every LED off (the external lights alone)
+        ambient = sensor(view.external, 4) if config.dark_frame else None
         centre_cam = np.linalg.solve(T, np.array([0.0, 0.0, 0.0, 1.0]))[:3]
         directions, irradiance = led_irradiance(positions, intensities, config.ring.mu, centre_cam[None])
         capture_view = CaptureView(name=f"{index:03d}", images=images, mask=view.mask, T_world_cam_nominal=nominal[index],
