@@ -47,11 +47,13 @@ def led_images(view: CaptureView) -> np.ndarray:
         ValueError: a dark frame whose shape is not the images' ``(H, W)``.
     """
     images = np.asarray(view.images, np.float32)
-    if view.ambient is None:
+    ambient = getattr(view, "ambient", None)  # (any object with images; CaptureView has the field)
+    if ambient is None:
         return images
-    ambient = np.asarray(view.ambient, np.float32)
+    ambient = np.asarray(ambient, np.float32)
     if ambient.shape != images.shape[1:]:
-        raise ValueError(f"view {view.name!r}: ambient (dark frame) must have shape {images.shape[1:]}, got {ambient.shape}")
+        raise ValueError(f"view {getattr(view, 'name', '?')!r}: ambient (dark frame) must have shape {images.shape[1:]}, "
+                         f"got {ambient.shape}")
     return np.maximum(images - ambient[None], 0.0)
 
 
