@@ -597,7 +597,8 @@ class Session:
 
     def _refine(self, prior_depth, normals, confidence, mask):
         if self.config.refine_mode == "prior_only":
-            return np.asarray(prior_depth, np.float32)
+            p = np.asarray(prior_depth, np.float32)
+            return np.where(np.asarray(mask, bool) & np.isfinite(p) & (p > 0), p, 0.0).astype(np.float32)
         out = _step.refine_view(self.config, jnp.asarray(prior_depth), normals, confidence, jnp.asarray(mask), self.K)
         return np.asarray(_block(out), np.float32)
 

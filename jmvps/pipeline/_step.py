@@ -389,9 +389,10 @@ first_view_photometric_scale_jit = jax.jit(first_view_photometric_scale)
 
 def refine_view(cfg: PipelineConfig, prior_depth, normals, confidence, mask, K):
     """The refined depth of ``cfg.refine_mode`` (Eq. 3 or an ablation; the prior itself for
-    ``"prior_only"``), float32."""
+    ``"prior_only"``), float32, 0 outside ``mask``."""
     if cfg.refine_mode == "prior_only":
-        return prior_depth
+        # (the step hands in a prior filled with 1 outside its usable pixels: never fused)
+        return jnp.where(mask, prior_depth, 0.0).astype(jnp.float32)
     args = (prior_depth, normals, confidence, mask, K)
     if cfg.refine_mode == "eq2":
         out = refine.refine_depth_eq2(*args, config=cfg.refine)

@@ -186,3 +186,23 @@ def test_session_symmetrises_lcnet_only_without_led_positions(capture, models, m
         s = pipeline.Session(cap.K, cap.image_size, cfg, models, led_positions=P)
         s._lights(v.images, v.mask, None)
         assert seen[-1] is want
+
+
+def test_prior_only_fuses_the_object_pixels_only(capture, models):
+    """``refine_mode="prior_only"`` (paper Fig. 6a's ablation): the step's prior is filled outside
+    its usable pixels, and that filler was once fused as a wall 1 m away (the volume then spanned
+    1.3 m and Fig. 6a's Chamfer was 501 mm)."""
+    cap, _ = capture
+    config = dataclasses.replace(CONFIG, refine_mode="prior_only")
+    params = pipeline.step_params(cap.K, cap.image_size, cap.led_positions, config=config, models=models)
+    state = pipeline.init_state(params)
+    for v in cap.views[:2]:
+        state, out = jmvps.step(params, state, pipeline.StepView.from_view(v))
+        depth = np.asarray(out.depth)
+        assert np.all(depth[~v.mask] == 0) and np.all(depth[v.mask & (depth > 0)] < 0.2)
+    side = float(state.volume.voxel_size) * config.tsdf_resolution
+    assert side < 6 * config.object_radius, side  # the volume is placed around the object
+    cfg_stages = dataclasses.replace(config, engine="stages")
+    session = pipeline.Session(cap.K, cap.image_size, cfg_stages, models, led_positions=cap.led_positions)
+    r = session.process(cap.views[0])
+    assert np.all(r.depth[~cap.views[0].mask] == 0)
