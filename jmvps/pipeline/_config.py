@@ -57,7 +57,8 @@ class PipelineConfig:
             or ``"distant"`` (one direction per LED, as SDPS-Net/CNN-PS assume). On our rig (LEDs
             4 cm off-axis, object at ~10 cm) the distant model biases least-squares normals by
             ~27° against ~0.5° for the near model with the true depth.
-        light_iterations: normals ↔ refinement alternations (the near model needs a depth).
+        light_iterations: normals ↔ refinement alternations of a later view (the near model needs
+            a depth; the first view makes one more).
         led_mu: LED angular fall-off exponent (cos^mu about the optical axis).
         calibrate_intensities: near model only: calibrate the LED intensities from each view's
             images (:func:`jmvps.normals.calibrate_intensities`, initialised from the light
@@ -100,7 +101,7 @@ class PipelineConfig:
             fit a Lambertian surface best with the pooled LED intensities held fixed; 18
             least-squares fits, ~20x cheaper than :func:`jmvps.depth.photometric_depth_scale`),
             ``"lights"``, and with ``"depth"`` also rescale each pass's refined depth by it (so the
-            fused depth and the next pass's lights carry the absolute scale). ``"off"`` (default):
+            fused depth and the next pass's lights carry the absolute scale; the default). ``"off"``:
             the light depth is the model rendered at the predicted pose, then the previous pass's
             refined depth, whose scale comes from aligning the prior to the model at the predicted
             pose (measured on the demo capture: 2-6.5 % off, view 1 of seed 0: 6.5 %). The normals
@@ -117,7 +118,11 @@ class PipelineConfig:
             registration no longer needs a scale: the default (``"depth"``, rigid ICP in
             :data:`DEFAULT_TRACKER`, no ``photometric_scale``, ``drift="global"``) gives F 0.971 /
             0.974 on seeds 1 / 2 (ARD 0.0033, mean rotation error 0.61 deg; see ``drift``). Cost
-            per view: two scale searches per pass, 50-190 ms each at stride 2 under load.
+            per view (``"depth"``): the light depth's search on the first pass only (later passes
+            light the last pass's refined depth, already at that scale) and the refined depth's on
+            every pass of the first view but on the first pass only of a later view (its second
+            pass reuses that factor and the first pass's LED calibration: 0.321 -> 0.298 s per view,
+            seeds F neutral, see README); ~15 ms per search at stride 2.
         normals_method: estimator of :func:`jmvps.normals.estimate_normals` (``"sparse"``,
             ``"cnnps"`` or ``"least_squares"``).
         num_samples: MC-dropout samples S.
