@@ -7,7 +7,8 @@ MC-dropout confidence; the depth prior on the median image and its metric alignm
 the stand-off and the normals; later views: the model rendered at the predicted pose); the
 refinement of paper Eq. 3, alternating with the normals (the near-field light vectors depend on
 the depth; by default every pass's refined depth and the first pass's light depth at the
-absolute scale of the LED cue, ``PipelineConfig.light_depth_scale``); frame-to-model ICP from
+absolute scale of the LED cue, ``PipelineConfig.light_depth_scale``; a later stop's second pass
+reuses its first pass's LED calibration and depth scale); frame-to-model ICP from
 the odometry prediction (rigid by default, sim(3) with ``IcpConfig.estimate_scale``), optionally
 the depth scale from the inverse-square law and a rigid ICP; and the TSDF integration of a
 registered view. It is the per-view part of :class:`jmvps.pipeline.Session` with the same stages
