@@ -203,7 +203,7 @@ class Session:
             self._step_params = _step.step_params(self.K, self.image_size, self.led_positions, config=cfg, models=self.models)
         if self._step_state is None:
             self._step_state = self._state_for_step()
-        state, out = _step.step(self._step_params, self._step_state, _step.StepView.from_view(view))
+        state, out = _step.step(self._step_params, self._step_state, _step.StepView.from_view(view, images))
         out = jax.tree_util.tree_map(np.asarray, out)
         self._step_state = state
         timings["step"] = time.perf_counter() - t0
@@ -337,10 +337,8 @@ class Session:
             fresh = first or it == 0
             if fresh or not (near and cfg.calibrate_intensities and self.led_positions is not None):
                 light_model, centre, log_e = self._light_model(dirs, ints, depth_for_lights, mask, images)
-            else:
-                d = np.where(mask, depth_for_lights, 0.0)
-                light_model = light_model._replace(depth=jnp.asarray(d, jnp.float32))
-                centre = lights_mod.object_centre(d, self.K)
+            else:  # (centre and log_e stay the first pass's; the LED positions are known)
+                light_model = light_model._replace(depth=jnp.asarray(np.where(mask, depth_for_lights, 0.0), jnp.float32))
             near = isinstance(light_model, normals_mod.NearLights)
             # the light vectors at the absolute depth; after the first pass the light depth is the
             # last pass's refined depth, already put at that scale with light_depth_scale="depth"

@@ -129,10 +129,11 @@ class StepView(NamedTuple):
     has_nominal: jax.Array
 
     @classmethod
-    def from_view(cls, view) -> "StepView":
-        """From a :class:`jmvps.io.CaptureView` (its dark frame subtracted, :func:`jmvps.io.led_images`)."""
+    def from_view(cls, view, images=None) -> "StepView":
+        """From a :class:`jmvps.io.CaptureView` (its dark frame subtracted, :func:`jmvps.io.led_images`;
+        ``images``: that result when the caller already has it)."""
         nominal = view.T_world_cam_nominal
-        return cls(jnp.asarray(led_images(view)), jnp.asarray(view.mask, bool),
+        return cls(jnp.asarray(led_images(view) if images is None else images, jnp.float32), jnp.asarray(view.mask, bool),
                    jnp.asarray(np.eye(4) if nominal is None else nominal, jnp.float32), jnp.asarray(nominal is not None))
 
 
@@ -538,7 +539,7 @@ def _step_jit(params: StepParams, state: StepState, view: StepView):
     def one_pass(i, carry):
         depth_l, prior, _, _, log_e_prev, e_logmean, e_prev, k_prev = carry
         # a later stop calibrates the LED intensities and searches the refined depth's absolute
-        # scale on its first pass only: the later pass reuses both (see _reuse_pass)
+        # scale on its first pass only: the later pass reuses both (carried in the loop state)
         fresh = first | (i == 0)
         with jax.named_scope("light_model"):
             def calibrated():
