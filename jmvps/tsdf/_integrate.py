@@ -109,16 +109,15 @@ def _valid_pixels(depth, mask, weight, ok):
 
 def _band_candidates(state: TsdfVolume, d, K, T_world_cam):
     """Blocks crossed by the truncation segments of every ``touch_stride``-th pixel (rows and
-    columns): ``(near, far, needs_far, coarse)``, where ``near`` is a list of 5
-    ``(H * W / S**2,)`` int32 id arrays (``G**3`` = none), ``far()`` computes 3 more (the
-    second crossings of segments spanning 3 blocks along an axis; all none unless
-    ``needs_far``), and ``coarse`` flags segments longer than that (their middle blocks are
-    missed).
+    columns): ``(near, far, needs, coarse)``, where ``near`` is a list of 5
+    ``(H * W / S**2,)`` int32 id arrays (``G**3`` = none), ``far[j - 2]()`` computes 3 more (the
+    j-th crossings per axis, j = 2 .. ``max_crossings``; all none unless ``needs[j - 2]``), and
+    ``coarse`` flags segments longer than that (their middle blocks are missed).
 
     The segment is the pixel's centre ray between depths ``d - mu`` and ``d + mu`` (Open3D's
     ``VoxelBlockGrid`` samples the same segment at 4 points). Its blocks are those of its two
     ends and of the points just past each block-boundary crossing, i.e. the exact 3-D DDA
-    traversal (Amanatides & Woo 1987) of a segment spanning at most 3 blocks per axis. With a
+    traversal (Amanatides & Woo 1987) of a segment spanning at most ``max_crossings + 1`` blocks per axis. With a
     stride ``S > 1`` only every S-th pixel activates blocks (Open3D's default is 4): S**2 times
     fewer candidates and fewer blocks per frame, at the price of band voxels near block edges
     that this frame leaves to its neighbours.
@@ -165,22 +164,38 @@ def _band_candidates(state: TsdfVolume, d, K, T_world_cam):
         b = [jnp.where(dq[k] > 0, plane, plane - 1.0) if m == k else jnp.floor(q0[m] + s * dq[m]) for m in range(3)]
         return block_id(b, has & crosses)
 
-    # The segment is at most 2 mu long, so at most 2 crossings per axis; a second one needs a
-    # segment longer than a block along the axis (2 mu |ray_k| > B voxels, rays near a world
-    # axis at 4 voxels of truncation in 8^3 blocks): those 3 lists are computed only when some
-    # pixel needs them (24 of the bunny capture's 36 frames at 512^3).
+    # The segment is 2 mu |ray| long (|ray| <= ~1.1 in the field of a usual camera), so it makes
+    # at most J = max_crossings(cfg) crossings per axis; a j-th one (j >= 2) needs a segment
+    # longer than j - 1 blocks along the axis (at 4 voxels of truncation: rays near a world axis
+    # in 8^3 blocks, most rays in 4^3 blocks): the lists of crossing j are computed only when
+    # some pixel needs them (j = 2: 24 of the bunny capture's 36 frames at 512^3 in 8^3 blocks).
     near = [block_id(b0, has), block_id(b1, has)] + [crossing(k, 1) for k in range(3)]
-    wide = jnp.zeros_like(has)
-    far_gap = jnp.zeros_like(has)
+    J = max_crossings(cfg)
+    far, needs = [], []
+    for j in range(2, J + 1):
+        wide = jnp.zeros_like(has)
+        for k in range(3):
+            wide = wide | (gap[k] >= j)
+        far.append(lambda j=j: [crossing(k, j) for k in range(3)])
+        needs.append(jnp.any(has & wide))
+    beyond = jnp.zeros_like(has)
     for k in range(3):
-        wide = wide | (gap[k] >= 2)
-        far_gap = far_gap | (gap[k] > 2)
-    return near, lambda: [crossing(k, 2) for k in range(3)], jnp.any(has & wide), jnp.any(has & far_gap)
+        beyond = beyond | (gap[k] > J)
+    return near, far, needs, jnp.any(has & beyond)
+
+
+def max_crossings(cfg) -> int:
+    """Block-boundary crossings per axis that ``_band_candidates`` follows for one pixel's
+    truncation segment (static): ``floor(3 mu / B) + 1`` with ``mu`` in voxels, i.e. enough for
+    segments up to 1.5 times the truncation band's depth (rays up to ~48 degrees off the camera
+    axis); longer ones set ``STATUS_COARSE_PIXELS``. 2 for 4 voxels of truncation in 8^3 blocks,
+    4 in 4^3 blocks."""
+    return int(np.floor(3.0 * cfg.truncation_voxels / cfg.block_size)) + 1
 
 
 def _touched_blocks(state: TsdfVolume, d, K, T_world_cam):
     """``(G**3,)`` bool flags of the blocks ``_band_candidates`` lists, and its ``coarse`` flag."""
-    near, far, needs_far, coarse = _band_candidates(state, d, K, T_world_cam)
+    near, far, needs, coarse = _band_candidates(state, d, K, T_world_cam)
 
     def mark(touched, lists):
         for cand in lists:
@@ -188,7 +203,8 @@ def _touched_blocks(state: TsdfVolume, d, K, T_world_cam):
         return touched
 
     touched = mark(jnp.zeros((state.config.num_grid_blocks,), bool), near)
-    touched = lax.cond(needs_far, lambda f: mark(f, far()), lambda f: f, touched)
+    for lists, need in zip(far, needs):
+        touched = lax.cond(need, lambda f, lists=lists: mark(f, lists()), lambda f: f, touched)
     return touched, coarse
 
 
@@ -236,7 +252,7 @@ def active_blocks(state: TsdfVolume, depth, mask, K, T_world_cam):
     Returns:
         ``(ids, count, coarse)``: ``(active_capacity,)`` int32 block ids in increasing order,
         padded with -1; the number of touched blocks (may exceed the capacity); whether some
-        pixel's band spans more than 3 blocks along an axis (those far blocks are missing).
+        pixel's band spans more blocks along an axis than ``max_crossings`` follows (those far blocks are missing).
     """
     depth = jnp.asarray(depth, jnp.float32)
     K = jnp.asarray(K, jnp.float32)

@@ -33,7 +33,7 @@ STATUS_OK = 0
 STATUS_BAD_POSE = 1  # non-finite or non-rigid T_world_cam: nothing was integrated
 STATUS_POOL_FULL = 2  # the block pool is full: some touched blocks were not allocated
 STATUS_ACTIVE_FULL = 4  # the frame touched more blocks than ``active_capacity``: some were skipped
-STATUS_COARSE_PIXELS = 8  # a pixel's truncation band spans > 3 blocks along an axis: far blocks skipped
+STATUS_COARSE_PIXELS = 8  # a pixel's truncation band spans more blocks than followed: far blocks skipped
 
 
 def status_message(status: int) -> str:
@@ -49,7 +49,8 @@ def status_message(status: int) -> str:
     if status & STATUS_ACTIVE_FULL:
         parts.append("the frame touched more blocks than active_capacity; some were skipped")
     if status & STATUS_COARSE_PIXELS:
-        parts.append("pixel footprints span more than 3 blocks; use a larger block_size or finer images")
+        parts.append("some pixel's truncation band spans more blocks than followed (far blocks skipped); "
+                     "use a larger block_size or a smaller truncation")
     return "; ".join(parts)
 
 
@@ -163,18 +164,20 @@ class TsdfConfig:
 
     @property
     def capacity(self) -> int:
-        """Blocks in the pool (default: all blocks up to 65536, i.e. 268 MB of TSDF + weight at 8^3,
-        or up to 32768 when attributes are fused, 604 MB with normals and RGB)."""
+        """Blocks in the pool (default: all blocks up to 2^25 voxels, i.e. 65536 blocks of 8^3 and
+        268 MB of TSDF + weight, or up to 2^24 voxels when attributes are fused, 604 MB with
+        normals and RGB)."""
         if self.block_capacity is not None:
             return int(min(self.block_capacity, self.num_grid_blocks))
-        return int(min(self.num_grid_blocks, 65536 if self.num_attributes == 0 else 32768))
+        return int(min(self.num_grid_blocks, (2**25 if self.num_attributes == 0 else 2**24) // self.voxels_per_block))
 
     @property
     def active(self) -> int:
-        """Static length of the per-frame active block list (default ``min(G**3, 32768)``)."""
+        """Static length of the per-frame active block list (default: all blocks up to 2^24 voxels,
+        ``min(G**3, 32768)`` blocks of 8^3)."""
         if self.active_capacity is not None:
             return int(min(self.active_capacity, self.num_grid_blocks))
-        return int(min(self.num_grid_blocks, 32768))
+        return int(min(self.num_grid_blocks, 2**24 // self.voxels_per_block))
 
     @property
     def voxels_per_block(self) -> int:

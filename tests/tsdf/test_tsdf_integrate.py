@@ -120,11 +120,11 @@ def _active_set(state, depth, mask, K, T):
     return set(ids[ids >= 0].tolist()), int(count)
 
 
-@pytest.mark.parametrize("chunk_blocks", [128, 3])
-def test_sparse_equals_dense_reference_on_random_depths(asym_camera, chunk_blocks):
+@pytest.mark.parametrize("chunk_blocks, block_size", [(128, 8), (3, 8), (7, 4)])
+def test_sparse_equals_dense_reference_on_random_depths(asym_camera, chunk_blocks, block_size):
     # chunk_blocks=3: a frame's ~20-40 active blocks run through many iterations of the chunk
-    # loop (its look-ahead carry and the padded tail); 128: one chunk.
-    state = _volume(32, chunk_blocks=chunk_blocks)
+    # loop (its look-ahead carry and the padded tail); 128: one chunk; 4^3 blocks: ~8x more.
+    state = _volume(32, chunk_blocks=chunk_blocks, block_size=block_size)
     frames, actives = [], []
     for k, angle in enumerate([0.0, 0.35, 0.7]):
         K, H, W, T = _camera(asym_camera, angle)
@@ -175,20 +175,23 @@ def test_min_distance_equals_the_dense_reference_and_changes_nothing_else(asym_c
         np.testing.assert_array_equal(np.asarray(y), np.asarray(x))
 
 
-@pytest.mark.parametrize("truncation", [4.0, 7.0])
-def test_active_blocks_are_the_blocks_crossed_by_the_truncation_segments(asym_camera, truncation):
-    # truncation 7 voxels: segments of 1.75 blocks, some spanning 3 blocks along an axis (the
-    # second crossings, computed only when a frame has such pixels; here 2 blocks only they
-    # reach); 4: none.
-    from jmvps.tsdf._integrate import _band_candidates
+@pytest.mark.parametrize("truncation, block_size", [(4.0, 8), (7.0, 8), (4.0, 4)])
+def test_active_blocks_are_the_blocks_crossed_by_the_truncation_segments(asym_camera, truncation, block_size):
+    # 8^3 blocks, truncation 7 voxels: segments of 1.75 blocks, some spanning 3 blocks along an
+    # axis (the second crossings, computed only when a frame has such pixels; here 2 blocks only
+    # they reach); 4: none. 4^3 blocks, truncation 4: segments of 2 blocks, second and third
+    # crossings (max_crossings follows 4).
+    from jmvps.tsdf._integrate import _band_candidates, max_crossings
 
-    state = _volume(64, truncation_voxels=truncation)
+    state = _volume(64, truncation_voxels=truncation, block_size=block_size)
+    assert max_crossings(state.config) == {(4.0, 8): 2, (7.0, 8): 3, (4.0, 4): 4}[truncation, block_size]
     K, H, W, T = _camera(asym_camera, 0.0 if truncation > 4 else 0.4)
     depth, mask = _wavy_depth(K, H, W, T, seed=3)
     active, count = _active_set(state, depth, mask, K, T)
     d = np.where(mask & np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
-    needs_far = _band_candidates(state, jnp.asarray(d), jnp.asarray(K, jnp.float32), jnp.asarray(T, jnp.float32))[2]
-    assert bool(needs_far) == (truncation > 4)
+    _, _, needs, coarse = _band_candidates(state, jnp.asarray(d), jnp.asarray(K, jnp.float32), jnp.asarray(T, jnp.float32))
+    assert bool(needs[0]) == (truncation > 4 or block_size == 4)
+    assert not bool(coarse)
     # Brute force: march each valid pixel's centre-ray segment [d - mu, d + mu] finely.
     cfg = state.config
     mu = cfg.truncation_voxels * float(state.voxel_size)

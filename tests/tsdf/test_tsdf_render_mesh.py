@@ -35,20 +35,26 @@ def _poses(n=8, height=0.03, dist=0.1):
     return poses
 
 
-@pytest.fixture(scope="module")
-def fused_sphere():
+def _fuse_sphere(block_size=8):
     K = np.array([[70.0, 0, 27.3], [0, 61.0, 21.8], [0, 0, 1]])  # fx != fy, cx != cy
     H, W = 44, 56
-    state = tsdf.init(BOUNDS, 64, fuse_normals=True, colour_channels=1)
+    state = tsdf.init(BOUNDS, 64, fuse_normals=True, colour_channels=1, block_size=block_size)
     for T in _poses():
         z, hit, n = _sphere_depth(K, H, W, T)
         albedo = np.full((H, W, 1), 0.5, np.float32)
         state = tsdf.integrate(state, z, hit, K, T, normals=n.astype(np.float32), colours=albedo)
+        assert int(state.status) == 0
     return state, K, (H, W)
 
 
-def test_render_matches_the_analytic_sphere(fused_sphere):
-    state, K, (H, W) = fused_sphere
+@pytest.fixture(scope="module")
+def fused_sphere():
+    return _fuse_sphere()
+
+
+@pytest.mark.parametrize("block_size", [8, 4])
+def test_render_matches_the_analytic_sphere(fused_sphere, block_size):
+    state, K, (H, W) = fused_sphere if block_size == 8 else _fuse_sphere(block_size)
     T = look_at([0.07, -0.06, 0.04], [0.0, 0.0, 0.0])  # a view that was not integrated
     depth, normals = tsdf.render(state, K, T, (H, W))
     depth, normals = np.asarray(depth), np.asarray(normals)
