@@ -67,6 +67,8 @@ def main(argv=None):
     ap.add_argument("--cnnps-pixels", type=int, default=500)
     ap.add_argument("--cnnps-lights", nargs="+", default=["gt_near"], help="light kinds CNN-PS is run with")
     ap.add_argument("--sparse-weights", default=None, help="directory with sparsenet.{msgpack,json} (default: the shipped weights)")
+    ap.add_argument("--no-smoothing", action="store_true",
+                    help="raw per-pixel estimates (estimate_normals(smoothing=None)) instead of the default bilateral smoothing")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="evaluate/results/normals.json")
     args = ap.parse_args(argv)
@@ -114,6 +116,8 @@ def main(argv=None):
                             extra = {"method": "sparse", "ls_gate": None} if method == "sparse_net" else {"method": method}
                             if extra["method"] == "sparse" and sparse_net is not None:
                                 extra["net"] = sparse_net
+                            if args.no_smoothing:
+                                extra["smoothing"] = None
                             if args.rotations is not None and extra["method"] != "least_squares":
                                 extra["rotations"] = args.rotations
                             n, conf = estimate_normals(view.images, lt, m, key=k, K=K, num_samples=args.num_samples, **extra)

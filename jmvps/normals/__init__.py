@@ -14,6 +14,7 @@ from ._least_squares import LeastSquaresConfig, least_squares_pixels
 from ._lights import DistantLights, NearLights, check_lights, pixel_lights, view_rotations
 from ._obsmap import observation_maps, rotate_about_view_axis, rotation_about_z
 from ._cnnps import CNNPS
+from ._smooth import DEFAULT_SMOOTHING, NormalSmoothing, smooth_normals
 from ._sparse import SparsePSNet, sparse_features
 from ._train import TrainConfig, default_data_config, train_network, validate_network
 from ._weights import PRETRAINED_NAMES, WEIGHTS_DIR, Pretrained, init_model, load_pretrained, save_pretrained
@@ -22,12 +23,14 @@ __all__ = [
     "CNNPS",
     "DEFAULT_LS_GATE",
     "DEFAULT_METHOD",
+    "DEFAULT_SMOOTHING",
     "DistantLights",
     "DropoutContext",
     "IntensityCalibration",
     "LeastSquaresConfig",
     "METHODS",
     "NearLights",
+    "NormalSmoothing",
     "ObservationBatch",
     "PRETRAINED_NAMES",
     "Pretrained",
@@ -55,6 +58,7 @@ __all__ = [
     "rotation_about_z",
     "sample_observations",
     "save_pretrained",
+    "smooth_normals",
     "sparse_features",
     "spread_to_confidence",
     "subtract_ambient",

@@ -21,7 +21,9 @@ Pipeline per view (paper Sec. 3.2 (i); DESIGN.md "MC dropout"):
      least squares is the more precise of the two (measured: ``evaluate/eval_normals.py``);
      elsewhere (highlights, metals, shadows, three lights) the network's MC mean;
 
-4. normals rotated back to the camera frame, scattered into ``(H, W, 3)``.
+4. normals rotated back to the camera frame, scattered into ``(H, W, 3)``;
+5. by default an edge-preserving bilateral smoothing inside the mask (``_smooth``, 0.7 px): the
+   per-pixel estimators' errors are nearly independent between pixels, the surface is not.
 
 A sparse net with ``context`` (``SparsePSNet.context``; an option, the shipped weights have none) also reads each pixel's
 brightness relative to the view: ``max_k m_k`` over its lower ``net.module.level_percentile``-th
@@ -50,6 +52,7 @@ from ._least_squares import LeastSquaresConfig, least_squares_pixels
 from ._lights import (DistantLights, Lights, NearLights, _fill_depth, _lights_at, _rotations_from_rays, check_lights,
                       pixel_lights, view_rotations)
 from ._obsmap import observation_maps, rotate_about_view_axis
+from ._smooth import DEFAULT_SMOOTHING, NormalSmoothing, smooth_normals
 from ._sparse import LEVEL_PERCENTILE, brightness_level, sparse_features
 from ._weights import Pretrained, _module, load_pretrained
 
@@ -439,6 +442,7 @@ def estimate_normals(
     return_spread: bool = False,
     max_pixels: Optional[int] = None,
     return_dropped: bool = False,
+    smoothing: Optional[NormalSmoothing] = DEFAULT_SMOOTHING,
 ):
     """Surface normals and per-pixel confidence from one view's photometric-stereo images.
 
@@ -488,6 +492,10 @@ def estimate_normals(
             it bounds memory, not time.
         return_dropped: also return the int32 scalar count of mask pixels left out by
             ``max_pixels`` (0 when they all fit; a JAX scalar when traced, else a Python int).
+        smoothing: the per-pixel estimates are then smoothed inside the mask by an
+            edge-preserving bilateral filter (:func:`smooth_normals`, default
+            :data:`DEFAULT_SMOOTHING`: 0.7 px, chosen on procedural validation views); None
+            returns the raw per-pixel estimates. The confidence is the per-pixel estimator's.
 
     Returns:
         ``(normals, confidence)``: ``(H, W, 3)`` float32 unit normals in the camera frame facing
@@ -533,6 +541,8 @@ def estimate_normals(
         max_pixels=None if max_pixels is None else int(max_pixels),
         options=tuple(sorted(opts.items())),
     )
+    if smoothing is not None:
+        normals = smooth_normals(normals, mask, smoothing)
     if not traced:
         normals, conf, spread, dropped = np.asarray(normals), np.asarray(conf), np.asarray(spread), int(dropped)
     out = (normals, conf) + ((spread,) if return_spread else ()) + ((dropped,) if return_dropped else ())

@@ -126,6 +126,11 @@ class PipelineConfig:
         normals_method: estimator of :func:`jmvps.normals.estimate_normals` (``"sparse"``,
             ``"cnnps"`` or ``"least_squares"``).
         num_samples: MC-dropout samples S.
+        smooth_normals: apply :func:`jmvps.normals.estimate_normals`' default bilateral smoothing
+            (:func:`jmvps.normals.smooth_normals`) to the per-view normals. Off: the pipeline uses
+            the raw per-pixel estimates. Measured on the default capture (README's command, seed 0):
+            normal MAE 0.69 -> 0.65 deg and depth ARD 0.0034 -> 0.0039 with it, F 0.978 -> 0.611
+            (tracking lost 6.8 deg on the last two views); see the README for the seeds.
         depth_prior: ``"depthnet"`` (the shipped monocular network on the median image) or
             ``"model"`` (no network: the model rendered at the predicted pose, and for the first
             view a fronto-parallel plane at the stand-off; an ablation, not the paper's method).
@@ -230,6 +235,7 @@ class PipelineConfig:
     light_depth_scale: Literal["off", "lights", "depth"] = "depth"
     normals_method: str = "sparse"
     num_samples: int = 10
+    smooth_normals: bool = False
     depth_prior: Literal["depthnet", "model"] = "depthnet"
     refine: RefineConfig = DEFAULT_REFINE
     refine_mode: Literal["eq3", "eq2", "constant", "prior_only"] = "eq3"

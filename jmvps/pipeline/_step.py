@@ -562,7 +562,8 @@ def _step_jit(params: StepParams, state: StepState, view: StepView):
             lights = lights._replace(depth=(k_l * lights.depth).astype(jnp.float32))
         with jax.named_scope("normals"):
             normals, conf = normals_mod.estimate_normals(
-                images, lights, mask, key=key, method=cfg.normals_method, K=K, num_samples=cfg.num_samples, net=net)
+                images, lights, mask, key=key, method=cfg.normals_method, K=K, num_samples=cfg.num_samples, net=net,
+                smoothing=normals_mod.DEFAULT_SMOOTHING if cfg.smooth_normals else None)
         # the scale from the model where it overlaps (later stops), else (the first stop: no
         # model, valid_model is empty) from the stand-off
         with jax.named_scope("align"):

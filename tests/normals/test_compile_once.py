@@ -109,7 +109,7 @@ def test_packed_chunks_match_the_per_pixel_core():
     assert 0 < keep.sum() < keep.size  # both branches are exercised
     for chunk in (37,):  # many partly filled chunks (the default size: test_two_pass_gate_matches_one_pass_gate)
         n2, c2, s2 = estimate_normals(images, lights, mask, key=key, method="sparse", net=net, num_samples=4, shared_masks=False,
-                                      chunk_size=chunk, return_spread=True)
+                                      chunk_size=chunk, return_spread=True, smoothing=None)
         np.testing.assert_allclose(n2.reshape(-1, 3)[idx], n1, **TOL[np.float32])
         np.testing.assert_allclose(c2.reshape(-1)[idx], np.asarray(c1), **TOL[np.float32])
         s2 = s2.reshape(-1)[idx]  # the MC spread: 0 where least squares is kept, the net's elsewhere

@@ -73,7 +73,7 @@ def test_view_level_reference_is_the_mask_quantile(gate, q):
     mask = rng.uniform(size=(H, W)) < 0.8
     key = jax.random.PRNGKey(1)
     lights = DistantLights(d, np.ones(L))
-    n2, c2 = estimate_normals(images, lights, mask, key=key, net=net, ls_gate=gate, chunk_size=16)
+    n2, c2 = estimate_normals(images, lights, mask, key=key, net=net, ls_gate=gate, chunk_size=16, smoothing=None)
     idx, obs, dirs, valid, R = prepare_pixels(images, lights, mask)
     omax = np.max(np.where(np.asarray(valid), np.asarray(obs), 0.0), -1)
     level = omax / _plain_lower_quantile(omax[omax > 0], q)

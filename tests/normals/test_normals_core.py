@@ -124,7 +124,8 @@ def test_least_squares_exact_lambertian(asym_camera, near):
     mask = np.ones((H, W), bool)
     mask[0, :5] = False
     cfg = LeastSquaresConfig(num_brightest=0)
-    est, conf = estimate_normals(images, lights, mask, key=jax.random.PRNGKey(0), method="least_squares", K=K, ls_config=cfg)
+    est, conf = estimate_normals(images, lights, mask, key=jax.random.PRNGKey(0), method="least_squares", K=K, ls_config=cfg,
+                                smoothing=None)
     est = np.asarray(est)
     assert _angle_deg(est[mask], n[mask]).max() < ANGLE_TOL_DEG[np.float32]
     assert np.all(est[~mask] == 0) and np.all(np.asarray(conf)[~mask] == 0)

@@ -163,7 +163,8 @@ def test_two_pass_gate_matches_one_pass_gate():
     mask[0, 0] = False
     key = jax.random.PRNGKey(2)
     lights = DistantLights(d, np.ones(L))
-    n2, c2 = (np.asarray(x) for x in estimate_normals(images, lights, mask, key=key, method="sparse", net=net, ls_gate=0.7))
+    n2, c2 = (np.asarray(x) for x in estimate_normals(images, lights, mask, key=key, method="sparse", net=net, ls_gate=0.7,
+                                                                smoothing=None))
     idx, obs, dirs, valid, R = prepare_pixels(images, lights, mask)
     n1, c1, _ = estimate_normals_pixels(obs, dirs, valid, jnp.asarray(idx, jnp.int32), seed_from_key(key), method="sparse", net=net, ls_gate=0.7)
     n1 = np.einsum("pji,pj->pi", np.asarray(R), np.asarray(n1))

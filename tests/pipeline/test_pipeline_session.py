@@ -147,9 +147,15 @@ def test_dark_frame_is_subtracted(tiny_capture):
     room = (0.2 * rng.random(v.mask.shape) * v.mask).astype(np.float32)
     with_room = dataclasses.replace(v, images=v.images + room[None], ambient=room)
     a = pipeline.Session(capture.K, capture.image_size, CONFIG).process(with_room, gt.views[0])
-    b = pipeline.Session(capture.K, capture.image_size, CONFIG).process(v, gt.views[0])
-    np.testing.assert_allclose(a.depth, b.depth, rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(a.normals, b.normals, rtol=0, atol=1e-4)
+    # the same view with the room light taken out by hand (the same float32 rounding of
+    # images + room - room), and the view as simulated (that rounding only)
+    by_hand = dataclasses.replace(v, images=np.maximum(with_room.images - room[None], 0.0))
+    b = pipeline.Session(capture.K, capture.image_size, CONFIG).process(by_hand, gt.views[0])
+    np.testing.assert_array_equal(a.depth, b.depth)
+    np.testing.assert_array_equal(a.normals, b.normals)
+    c = pipeline.Session(capture.K, capture.image_size, CONFIG).process(v, gt.views[0])
+    np.testing.assert_allclose(a.depth, c.depth, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(a.normals, c.normals, rtol=0, atol=1e-3)
     # the step's input too
     np.testing.assert_allclose(np.asarray(pipeline.StepView.from_view(with_room).images), v.images, rtol=0, atol=1e-6)
 
