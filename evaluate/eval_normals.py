@@ -11,7 +11,10 @@ before any depth estimate / LCNet-predicted distant lights when ``jmvps.lights``
 per estimator and per
 material family the mean angular error and Spearman(1 - Lambda, error), and writes them as JSON
 (``--out``). CNN-PS is evaluated on a random subset of each view's pixels (``--cnnps-pixels``)
-because it costs ~10^4 times the sparse net per pixel on this CPU.
+because it costs ~10^4 times the sparse net per pixel on this CPU. Every estimator runs as
+``estimate_normals`` does by default, i.e. with its bilateral smoothing of the estimates
+(``jmvps.normals.smooth_normals``; on CNN-PS's sparse pixel subset it has few neighbours);
+``--no-smoothing`` gives the raw per-pixel estimates.
 """
 
 from __future__ import annotations
