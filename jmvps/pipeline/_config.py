@@ -128,9 +128,11 @@ class PipelineConfig:
         num_samples: MC-dropout samples S.
         smooth_normals: apply :func:`jmvps.normals.estimate_normals`' default bilateral smoothing
             (:func:`jmvps.normals.smooth_normals`) to the per-view normals. Off: the pipeline uses
-            the raw per-pixel estimates. Measured on the default capture (README's command, seed 0):
-            normal MAE 0.69 -> 0.65 deg and depth ARD 0.0034 -> 0.0039 with it, F 0.978 -> 0.611
-            (tracking lost 6.8 deg on the last two views); see the README for the seeds.
+            the raw per-pixel estimates. Measured (``python evaluate/eval_tables.py seeds --set
+            smooth_normals=True``, README's capture, seeds 0-3): F 0.978 / 0.893 / 0.585 / 0.846 ->
+            0.611 / 0.667 / 0.311 / 0.743 (ICP-aligned 0.981 / 0.989 / 0.960 / 0.990 -> 0.659 /
+            0.966 / 0.439 / 0.990), depth ARD 0.0034 -> 0.0034-0.0040, 33-35 of 35 views
+            registered, although the normals are better (seed 0: MAE 0.69 -> 0.65 deg).
         depth_prior: ``"depthnet"`` (the shipped monocular network on the median image) or
             ``"model"`` (no network: the model rendered at the predicted pose, and for the first
             view a fronto-parallel plane at the stand-off; an ablation, not the paper's method).
