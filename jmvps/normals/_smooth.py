@@ -13,13 +13,16 @@ term ``exp(-(1 - cos) / tau)`` weighs a neighbour 10 degrees away by 0.86 and on
 by 0.26 at ``tau = 0.1``, so a crease is not rounded off). Pixels outside the mask or with a zero
 normal neither contribute nor change.
 
-The defaults (``sigma = 0.7`` px, ``tau = 0.1``) were chosen on procedural validation views
-(12 ``make_object`` / ``make_extra_object`` shapes with seeds 1 000 000+, the simulator's matte /
+The defaults (``sigma = 1`` px, ``tau = 0.1``, ``keep_edges``: a pixel whose 5x5 window is not
+all inside the mask keeps its own estimate) were chosen on procedural validation views (12
+``make_object`` / ``make_extra_object`` shapes with seeds 1 000 000+, the simulator's matte /
 glossy / metallic presets, the default 8-LED rig, true near-field lights, the shipped sparse
 estimator) by the smallest mean of the three families' mean angular errors among Gaussian
-(sigma 0.5-1.5) and bilateral (sigma 0.7-1.5, tau 0.01-0.3) variants: 0.870 / 1.655 / 7.998 ->
-0.627 / 1.461 / 7.362 degrees (a plain Gaussian of sigma 0.7: 0.739 / 1.568 / 7.289). The shared
-meshes were not used for the choice.
+(sigma 0.5-1.5) and bilateral (sigma 0.7-1.5, tau 0.01-0.3, with and without ``keep_edges``)
+variants: 0.870 / 1.655 / 7.998 -> 0.616 / 1.457 / 7.243 degrees (sigma 0.7 without
+``keep_edges``: 0.627 / 1.461 / 7.362, but the 3-px rim 1.19 -> 1.66 degrees on matte shapes, its
+normals tilted towards the camera; a plain Gaussian of sigma 0.7: 0.739 / 1.568 / 7.289). The
+shared meshes were not used for the choice.
 """
 
 from __future__ import annotations
@@ -42,10 +45,15 @@ class NormalSmoothing:
         sigma: spatial standard deviation, pixels (the window radius is ``ceil(2 sigma)``).
         tau: range scale on ``1 - cos`` of the angle between the two normals (smaller keeps
             creases sharper; ``inf`` = a plain masked Gaussian).
+        keep_edges: a pixel whose window is not all valid (it reaches outside the mask or over a
+            pixel without a normal) keeps its own estimate. Near the silhouette the normals turn
+            fast, and a one-sided window pulls them towards the camera (validation: the 3-px rim's
+            error 1.19 -> 1.66 deg on matte shapes with it off, 1.29 with it on).
     """
 
-    sigma: float = 0.7
+    sigma: float = 1.0
     tau: float = 0.1
+    keep_edges: bool = True
 
     def __post_init__(self):
         if not (self.sigma > 0 and math.isfinite(self.sigma)):
@@ -83,17 +91,18 @@ def smooth_normals(normals, mask, smoothing: NormalSmoothing = DEFAULT_SMOOTHING
     m = jnp.asarray(mask, bool)
     if n.ndim != 3 or n.shape[-1] != 3 or m.shape != n.shape[:2]:
         raise ValueError(f"normals must be (H, W, 3) and mask (H, W) of the same size, got {n.shape} and {m.shape}")
-    return _smooth(n, m, float(smoothing.sigma), float(smoothing.tau), smoothing.radius)
+    return _smooth(n, m, float(smoothing.sigma), float(smoothing.tau), smoothing.radius, bool(smoothing.keep_edges))
 
 
-@functools.partial(jax.jit, static_argnums=(2, 3, 4))
-def _smooth(n, m, sigma, tau, r):
+@functools.partial(jax.jit, static_argnums=(2, 3, 4, 5))
+def _smooth(n, m, sigma, tau, r, keep_edges):
     H, W, _ = n.shape
     valid = m & (jnp.sum(n * n, axis=-1) > 0)
     c = [jnp.where(valid, n[..., k], 0.0) for k in range(3)]  # per component (XLA:CPU: no axes of 3)
     pad = [jnp.pad(x, r) for x in c]
     vpad = jnp.pad(valid, r)
     acc = [jnp.zeros((H, W), jnp.float32) for _ in range(3)]
+    full = valid  # every pixel of the window valid (keep_edges)
     inv_tau = 0.0 if math.isinf(tau) else 1.0 / tau
     for dv in range(-r, r + 1):
         for du in range(-r, r + 1):
@@ -102,11 +111,12 @@ def _smooth(n, m, sigma, tau, r):
                 continue
             q = [x[r + dv:r + dv + H, r + du:r + du + W] for x in pad]
             vq = vpad[r + dv:r + dv + H, r + du:r + du + W]
+            full = full & vq
             cos = c[0] * q[0] + c[1] * q[1] + c[2] * q[2]
             w = jnp.where(vq, g * jnp.exp((cos - 1.0) * inv_tau), 0.0)
             acc = [a + w * x for a, x in zip(acc, q)]
     norm = jnp.sqrt(acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2])
-    ok = valid & (norm > 0)
+    ok = valid & (norm > 0) & (full if keep_edges else True)
     inv = jnp.where(ok, 1.0 / jnp.where(ok, norm, 1.0), 0.0)
     out = jnp.stack([jnp.where(ok, a * inv, x) for a, x in zip(acc, c)], axis=-1)
     return jnp.where(m[..., None], out, n)

@@ -13,7 +13,7 @@ def _unit(v):
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
-def _reference(n, mask, sigma, tau):
+def _reference(n, mask, sigma, tau, keep_edges):
     """The filter written as a double loop over pixels and window offsets (float64)."""
     H, W, _ = n.shape
     r = int(np.ceil(2 * sigma))
@@ -24,14 +24,19 @@ def _reference(n, mask, sigma, tau):
             if not valid[v, u]:
                 continue
             acc = np.zeros(3)
+            full = True
             for dv in range(-r, r + 1):
                 for du in range(-r, r + 1):
                     q, p = v + dv, u + du
                     g = np.exp(-(du * du + dv * dv) / (2 * sigma * sigma))
-                    if g < 1e-4 or not (0 <= q < H and 0 <= p < W) or not valid[q, p]:
+                    if g < 1e-4:
+                        continue
+                    if not (0 <= q < H and 0 <= p < W) or not valid[q, p]:
+                        full = False
                         continue
                     acc += g * np.exp((n[v, u] @ n[q, p] - 1.0) / tau) * n[q, p]
-            out[v, u] = acc / np.linalg.norm(acc)
+            if full or not keep_edges:
+                out[v, u] = acc / np.linalg.norm(acc)
     return out
 
 
@@ -43,13 +48,16 @@ def _noisy_plane(rng, H=14, W=17, noise=0.15):
     return n.astype(np.float32), mask
 
 
-@pytest.mark.parametrize("sigma, tau", [(0.7, 0.1), (1.3, 0.02), (0.5, np.inf)])
-def test_smooth_normals_equals_the_plain_loop(sigma, tau):
+@pytest.mark.parametrize("sigma, tau, keep_edges", [(1.0, 0.1, True), (0.7, 0.1, False), (1.3, 0.02, True), (0.5, np.inf, False)])
+def test_smooth_normals_equals_the_plain_loop(sigma, tau, keep_edges):
     rng = np.random.default_rng(0)
     n, mask = _noisy_plane(rng)
     n[5, 6] = 0.0  # a mask pixel without a normal: neither contributes nor changes
-    out = np.asarray(smooth_normals(n, mask, NormalSmoothing(sigma, tau)))
-    ref = _reference(n, mask, sigma, tau)
+    out = np.asarray(smooth_normals(n, mask, NormalSmoothing(sigma, tau, keep_edges)))
+    ref = _reference(n, mask, sigma, tau, keep_edges)
+    if keep_edges:  # the pixels next to the mask's edge (and to the hole) keep their estimate
+        assert np.array_equal(out[mask][np.all(ref[mask] == n[mask], -1)], n[mask][np.all(ref[mask] == n[mask], -1)])
+        assert 0 < np.sum(np.all(out == n, -1) & mask) < mask.sum() - 20
     np.testing.assert_allclose(out[mask], ref[mask], atol=2e-6)
     np.testing.assert_array_equal(out[~mask], n[~mask])  # outside the mask: untouched
     np.testing.assert_array_equal(out[5, 6], 0.0)
@@ -69,7 +77,7 @@ def test_smoothing_reduces_noise_and_keeps_a_crease():
     # the columns next to the crease stay on their own plane (a Gaussian would mix them)
     crease = slice(W // 2 - 1, W // 2 + 1)
     assert err(out)[:, crease].mean() < err(noisy)[:, crease].mean()
-    plain = np.asarray(smooth_normals(noisy, mask, NormalSmoothing(0.7, np.inf)))
+    plain = np.asarray(smooth_normals(noisy, mask, NormalSmoothing(1.0, np.inf)))
     assert err(plain)[:, crease].mean() > 3.0 > err(out)[:, crease].mean()
 
 
