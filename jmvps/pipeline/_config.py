@@ -132,7 +132,9 @@ class PipelineConfig:
             smooth_normals=True``, README's capture, seeds 0-3): F 0.978 / 0.893 / 0.585 / 0.846 ->
             0.611 / 0.667 / 0.311 / 0.743 (ICP-aligned 0.981 / 0.989 / 0.960 / 0.990 -> 0.659 /
             0.966 / 0.439 / 0.990), depth ARD 0.0034 -> 0.0034-0.0040, 33-35 of 35 views
-            registered, although the normals are better (seed 0: MAE 0.69 -> 0.65 deg).
+            registered, although the normals are better (seed 0: MAE 0.69 -> 0.65 deg); smoothed
+            normals for the refinement only: seeds 0 / 2 F 0.751 / 0.323; with the filter's edge
+            rule (``keep_edges``, the current default): 0.552 / 0.297. Not understood yet.
         depth_prior: ``"depthnet"`` (the shipped monocular network on the median image) or
             ``"model"`` (no network: the model rendered at the predicted pose, and for the first
             view a fronto-parallel plane at the stand-off; an ablation, not the paper's method).
