@@ -22,7 +22,7 @@ Pipeline per view (paper Sec. 3.2 (i); DESIGN.md "MC dropout"):
      elsewhere (highlights, metals, shadows, three lights) the network's MC mean;
 
 4. normals rotated back to the camera frame, scattered into ``(H, W, 3)``;
-5. by default an edge-preserving bilateral smoothing inside the mask (``_smooth``, 0.7 px): the
+5. by default an edge-preserving bilateral smoothing inside the mask (``_smooth``, 1 px): the
    per-pixel estimators' errors are nearly independent between pixels, the surface is not.
 
 A sparse net with ``context`` (``SparsePSNet.context``; an option, the shipped weights have none) also reads each pixel's
@@ -494,7 +494,7 @@ def estimate_normals(
             ``max_pixels`` (0 when they all fit; a JAX scalar when traced, else a Python int).
         smoothing: the per-pixel estimates are then smoothed inside the mask by an
             edge-preserving bilateral filter (:func:`smooth_normals`, default
-            :data:`DEFAULT_SMOOTHING`: 0.7 px, chosen on procedural validation views); None
+            :data:`DEFAULT_SMOOTHING`: 1 px, chosen on procedural validation views); None
             returns the raw per-pixel estimates. The confidence is the per-pixel estimator's.
 
     Returns:
