@@ -154,8 +154,8 @@ def test_dark_frame_is_subtracted(tiny_capture):
     np.testing.assert_array_equal(a.depth, b.depth)
     np.testing.assert_array_equal(a.normals, b.normals)
     c = pipeline.Session(capture.K, capture.image_size, CONFIG).process(v, gt.views[0])
-    np.testing.assert_allclose(a.depth, c.depth, rtol=1e-4, atol=1e-5)
-    np.testing.assert_allclose(a.normals, c.normals, rtol=0, atol=1e-3)
+    np.testing.assert_allclose(a.depth, c.depth, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(a.normals, c.normals, rtol=0, atol=1e-4)
     # the step's input too
     np.testing.assert_allclose(np.asarray(pipeline.StepView.from_view(with_room).images), v.images, rtol=0, atol=1e-6)
 
