@@ -134,7 +134,11 @@ class PipelineConfig:
             0.966 / 0.439 / 0.990), depth ARD 0.0034 -> 0.0034-0.0040, 33-35 of 35 views
             registered, although the normals are better (seed 0: MAE 0.69 -> 0.65 deg); smoothed
             normals for the refinement only: seeds 0 / 2 F 0.751 / 0.323; with the filter's edge
-            rule (``keep_edges``, the current default): 0.552 / 0.297. Not understood yet.
+            rule (``keep_edges``, the current default): 0.552 / 0.297. With the true poses seed 0 fuses
+            to F 0.986 raw / 0.984 smoothed, but the refined depth's ARD is 0.0032 / 0.0039 (normal
+            MAE 0.69 / 0.75 deg: the sculpture's ~1 mm grooves are blurred): the integration of
+            Eq. 3 already averages the normals' independent noise, while the filter's small,
+            spatially correlated errors integrate into the depth, and the tracking feels them.
         depth_prior: ``"depthnet"`` (the shipped monocular network on the median image) or
             ``"model"`` (no network: the model rendered at the predicted pose, and for the first
             view a fronto-parallel plane at the stand-off; an ablation, not the paper's method).
