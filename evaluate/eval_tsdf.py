@@ -108,6 +108,7 @@ def main():
     parser.add_argument("--resolution", type=int, default=512)
     parser.add_argument("--truncation", type=float, default=4.0, help="truncation in voxels")
     parser.add_argument("--touch-stride", type=int, default=1)
+    parser.add_argument("--block-size", type=int, default=8, help="voxels per block side (8 = Open3D's)")
     parser.add_argument("--samples", type=int, default=2_000_000, help="points sampled per mesh")
     parser.add_argument("--no-open3d", action="store_true")
     parser.add_argument("--bounds", choices=("all", "first"), default="all")
@@ -155,7 +156,7 @@ def main():
             bounds = all_view_bounds(depths, masks, K, poses)
 
         state = tsdf.init(bounds, args.resolution, truncation_voxels=args.truncation, touch_stride=args.touch_stride,
-                          **fusion)
+                          block_size=args.block_size, **fusion)
         times = []
         for depth, mask, T in zip(depths, masks, poses):
             t0 = time.perf_counter()
