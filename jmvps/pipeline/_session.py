@@ -349,8 +349,7 @@ class Session:
                 light_model = light_model._replace(depth=(k_l * light_model.depth).astype(jnp.float32))
             if cfg.drop_edge_islands and islands is None:
                 islands = self._edge_islands(images, mask, light_model)
-            kw = dict(method=cfg.normals_method, K=self.K,
-                      smoothing=normals_mod.DEFAULT_SMOOTHING if cfg.smooth_normals else None)
+            kw = dict(method=cfg.normals_method, K=self.K, smoothing=_step.normals_smoothing(cfg))
             if cfg.normals_method != "least_squares":
                 kw.update(num_samples=cfg.num_samples, net=self.models.normals)
             normals, confidence = _block(normals_mod.estimate_normals(jnp.asarray(images), light_model, jnp.asarray(mask), key=key, **kw))

@@ -389,6 +389,12 @@ def first_view_photometric_scale(images, lights, mask):
 first_view_photometric_scale_jit = jax.jit(first_view_photometric_scale)
 
 
+def normals_smoothing(cfg: PipelineConfig):
+    """The ``smoothing`` argument of ``estimate_normals`` for ``cfg`` (both engines): its default
+    filter with ``cfg.smooth_normals``, else None (the raw per-pixel estimates)."""
+    return normals_mod.DEFAULT_SMOOTHING if cfg.smooth_normals else None
+
+
 def refine_view(cfg: PipelineConfig, prior_depth, normals, confidence, mask, K):
     """The refined depth of ``cfg.refine_mode`` (Eq. 3 or an ablation; the prior itself for
     ``"prior_only"``), float32, 0 outside ``mask``."""
@@ -563,7 +569,7 @@ def _step_jit(params: StepParams, state: StepState, view: StepView):
         with jax.named_scope("normals"):
             normals, conf = normals_mod.estimate_normals(
                 images, lights, mask, key=key, method=cfg.normals_method, K=K, num_samples=cfg.num_samples, net=net,
-                smoothing=normals_mod.DEFAULT_SMOOTHING if cfg.smooth_normals else None)
+                smoothing=normals_smoothing(cfg))
         # the scale from the model where it overlaps (later stops), else (the first stop: no
         # model, valid_model is empty) from the stand-off
         with jax.named_scope("align"):
