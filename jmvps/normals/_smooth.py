@@ -20,9 +20,10 @@ glossy / metallic presets, the default 8-LED rig, true near-field lights, the sh
 estimator) by the smallest mean of the three families' mean angular errors among Gaussian
 (sigma 0.5-1.5) and bilateral (sigma 0.7-1.5, tau 0.01-0.3, with and without ``keep_edges``)
 variants: 0.870 / 1.655 / 7.998 -> 0.616 / 1.457 / 7.243 degrees (sigma 0.7 without
-``keep_edges``: 0.627 / 1.461 / 7.362, but the 3-px rim 1.19 -> 1.66 degrees on matte shapes, its
+``keep_edges``: 0.627 / 1.461 / 7.362, but the 3-px rim 1.37 -> 2.00 degrees on matte shapes, its
 normals tilted towards the camera; a plain Gaussian of sigma 0.7: 0.739 / 1.568 / 7.289). The
-shared meshes were not used for the choice.
+shared meshes were not used for the choice. Reproduced by ``python
+evaluate/choose_normal_smoothing.py --out evaluate/results/normal_smoothing_choice.json``.
 """
 
 from __future__ import annotations
@@ -47,8 +48,9 @@ class NormalSmoothing:
             creases sharper; ``inf`` = a plain masked Gaussian).
         keep_edges: a pixel whose window is not all valid (it reaches outside the mask or over a
             pixel without a normal) keeps its own estimate. Near the silhouette the normals turn
-            fast, and a one-sided window pulls them towards the camera (validation: the 3-px rim's
-            error 1.19 -> 1.66 deg on matte shapes with it off, 1.29 with it on).
+            fast, and a one-sided window pulls them towards the camera (validation,
+            ``evaluate/choose_normal_smoothing.py``: the 3-px rim's error on matte shapes 1.37
+            deg raw, 2.00 with sigma 0.7 and it off, 1.42 with the defaults).
     """
 
     sigma: float = 1.0
