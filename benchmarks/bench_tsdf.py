@@ -89,7 +89,7 @@ def ours_phase(frames, bounds, resolution, truncation, fusion, *, frames_only=Fa
         return times, state
     tsdf.extract_mesh(state)  # warm: the first call compiles the pool slice for this block count
     extract = {}
-    for method in ("blocks", "skimage"):  # the default (skimage) last: its mesh is the one counted
+    for method in ("skimage", "blocks"):  # the default (blocks) last: its mesh is the one counted
         mesh, t, c = _timed(lambda: tsdf.extract_mesh(state, method=method))
         extract[method] = (t, c)
     jax.block_until_ready(tsdf.render(state, K, poses[-1], depths.shape[1:]))

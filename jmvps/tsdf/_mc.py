@@ -17,7 +17,7 @@ import functools
 
 import numpy as np
 
-__all__ = ["case_table", "marching_cubes_blocks"]
+__all__ = ["case_table", "cell_edge_keys", "decode_keys"]
 
 # Corner c = x + 2 y + 4 z of the unit cell; the 12 edges as (corner, corner) with axis.
 _CORNERS = np.array([[c & 1, (c >> 1) & 1, (c >> 2) & 1] for c in range(8)])
@@ -47,11 +47,14 @@ def case_table():
     triangles as cube-edge triples, padded with -1, oriented towards the positive side."""
     edge_of = {frozenset(e): i for i, e in enumerate(_EDGES)}
     table = np.full((256, 16), -1, np.int8)
-    mid = (_CORNERS[[a for a, _ in _EDGES]] + _CORNERS[[b for _, b in _EDGES]]) / 2.0
+    # Plain Python on 3-tuples (numpy's per-call overhead on tiny arrays made this ~0.1 s).
+    corners = [tuple(int(x) for x in c) for c in _CORNERS]
+    mid = [tuple((corners[a][k] + corners[b][k]) / 2.0 for k in range(3)) for a, b in _EDGES]
+    faces = _faces()
     for case in range(1, 255):
         neg = [(case >> c) & 1 == 1 for c in range(8)]
         adj = {}  # edge -> edges it is joined to by a face segment
-        for cyc in _faces():
+        for cyc in faces:
             cut = [edge_of[frozenset((cyc[i], cyc[(i + 1) % 4]))] for i in range(4)
                    if neg[cyc[i]] != neg[cyc[(i + 1) % 4]]]
             if len(cut) == 2:
@@ -81,38 +84,43 @@ def case_table():
                 prev, cur = cur, nxt
             todo -= set(loop)
             # Orientation: the loop's (Newell) normal against the negative -> positive direction.
-            pts = mid[loop]
-            normal = np.sum(np.cross(pts, np.roll(pts, -1, axis=0)), axis=0)
-            out = np.zeros(3)
+            normal = [0.0, 0.0, 0.0]
+            for i, e in enumerate(loop):
+                p, q = mid[e], mid[loop[(i + 1) % len(loop)]]
+                normal[0] += p[1] * q[2] - p[2] * q[1]
+                normal[1] += p[2] * q[0] - p[0] * q[2]
+                normal[2] += p[0] * q[1] - p[1] * q[0]
+            out = [0.0, 0.0, 0.0]
             for e in loop:
                 a, b = _EDGES[e]
-                out += (_CORNERS[b] - _CORNERS[a]) * (1.0 if neg[a] else -1.0)
-            if np.dot(normal, out) < 0:
+                sign = 1.0 if neg[a] else -1.0
+                for k in range(3):
+                    out[k] += (corners[b][k] - corners[a][k]) * sign
+            if sum(normal[k] * out[k] for k in range(3)) < 0:
                 loop = loop[::-1]
             tris += [(loop[0], loop[i], loop[i + 1]) for i in range(1, len(loop) - 1)]
         assert len(tris) <= 5, (case, tris)
-        table[case, :3 * len(tris)] = np.array(tris, np.int8).reshape(-1)
+        if tris:
+            table[case, :3 * len(tris)] = np.array(tris, np.int8).reshape(-1)
     return table
 
 
-def marching_cubes_blocks(values, valid, block_coords, block_size: int, neighbour_slot, cell_valid=None):
-    """Marching cubes over voxel blocks laid out as tiles.
+def cell_edge_keys(values, valid, block_size: int, cell_valid=None):
+    """The grid edge of every triangle corner of the marching cubes of tiles, as a key.
 
     Args:
         values: ``(n, T, T, T)`` float32 field per tile (``T = block_size + 1``: the block's
             voxels and the first layer of its +x/+y/+z neighbours).
         valid: ``(n, T, T, T)`` bool, voxels that may be used (a cell is meshed only if its 8
             corners are valid).
-        block_coords: ``(n, 3)`` int block coordinates of the tiles.
         block_size: ``B``.
-        neighbour_slot: callable mapping ``(m, 3)`` block coordinates to tile indices (-1 if
-            none): used to find the owner tile of vertices on the tiles' +x/+y/+z faces.
         cell_valid: optional ``(n, B, B, B)`` bool, cells (by lower corner) that may be meshed
             besides the ``valid`` rule; None = all.
 
     Returns:
-        ``(verts, faces)``: ``(V, 3)`` float64 vertices in voxel coordinates (voxel ``g`` at
-        ``g``), ``(F, 3)`` int64 faces oriented towards positive values.
+        ``(3 F,)`` int64 keys, three per triangle (oriented towards positive values), in cell
+        order: ``((tile * T + i) * T + j) * T + k) * 3 + axis`` for the edge from voxel
+        ``(i, j, k)`` of the tile (in ``[0, B]``: ``B`` is the neighbours' layer) along ``axis``.
     """
     n = values.shape[0]
     B = block_size
@@ -132,8 +140,8 @@ def marching_cubes_blocks(values, valid, block_coords, block_size: int, neighbou
         ok &= cell_valid.view(np.uint8)
     cell = np.flatnonzero((ok != 0) & (case != 0) & (case != 255))
     if len(cell) == 0:
-        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
-    tri = case_table()[case.reshape(-1)[cell]]  # (m, 16) cube edges, -1 padded
+        return np.zeros(0, np.int64)
+    tri = np.take(case_table(), case.reshape(-1)[cell], axis=0)  # (m, 16) cube edges, -1 padded
     count = np.count_nonzero(tri >= 0, axis=1)
     edges = tri[tri >= 0]  # (3 F,) in cell order
     # Grid edges are numbered in a padded per-tile space ((B+1)^3 voxels x 3 axes): the edge of
@@ -141,38 +149,15 @@ def marching_cubes_blocks(values, valid, block_coords, block_size: int, neighbou
     T = B + 1
     tile, rem = np.divmod(cell, B ** 3)
     cell_t = ((tile * T + rem // (B * B)) * T + (rem // B) % B) * T + rem % B
-    key = (np.repeat(cell_t, count) + _EDGE_OFFSET_T(T)[edges]) * 3 + _EDGE_AXIS[edges]
-    used = np.zeros(n * T ** 3 * 3, bool)
-    used[key] = True
-    where = np.flatnonzero(used)
-    # Decode the used edges; one on a tile's +x/+y/+z face is the same grid edge as one of the
-    # neighbouring tile's: give it the neighbour's key (its owner, the tile holding its voxel).
-    vt, rem = np.divmod(where, T ** 3 * 3)
-    rem, ax = np.divmod(rem, 3)
-    g = np.stack([rem // (T * T), (rem // T) % T, rem % T], -1)
-    canon = where.copy()
-    spill = g >= B
-    need = np.flatnonzero(spill.any(1))
-    if len(need):
-        shift = spill[need].astype(np.int64)
-        owner = neighbour_slot(block_coords[vt[need]] + shift)
-        gl = g[need] - shift * B
-        ok_n = owner >= 0
-        okey = ((((owner * T + gl[:, 0]) * T + gl[:, 1]) * T + gl[:, 2]) * 3 + ax[need])
-        canon[need] = np.where(ok_n, okey, where[need])
-    uniq, first, inverse = np.unique(canon, return_index=True, return_inverse=True)
-    vid = np.empty(len(used), np.int32)  # read only at used entries
-    vid[where] = inverse.reshape(-1)
-    faces = vid[key].reshape(-1, 3).astype(np.int64)
-    # Vertex positions: linear interpolation along the edge (in the tile that listed it first).
-    vt, g, ax = vt[first], g[first], ax[first]
-    g1 = g + np.eye(3, dtype=np.int64)[ax]
-    v0 = values[vt, g[:, 0], g[:, 1], g[:, 2]].astype(np.float64)
-    v1 = values[vt, g1[:, 0], g1[:, 1], g1[:, 2]].astype(np.float64)
-    t = v0 / np.where(v0 != v1, v0 - v1, 1.0)
-    verts = (block_coords[vt] * B + g).astype(np.float64)
-    verts[np.arange(len(ax)), ax] += t
-    return verts, faces
+    return (np.repeat(cell_t, count) + _EDGE_OFFSET_T(T)[edges]) * 3 + _EDGE_AXIS[edges]
+
+
+def decode_keys(keys, block_size: int):
+    """``cell_edge_keys``' keys as ``(tile, (m, 3) voxel in the tile's padded space, axis)``."""
+    T = block_size + 1
+    tile, rem = np.divmod(keys, T ** 3 * 3)
+    rem, axis = np.divmod(rem, 3)
+    return tile, np.stack([rem // (T * T), (rem // T) % T, rem % T], -1), axis
 
 
 @functools.lru_cache(maxsize=8)

@@ -9,14 +9,18 @@ belongs to exactly one block's cube, so it is meshed once. A volume that tracks 
 second surface of a sheet seen from both sides; ``extract_mesh``'s ``max_seen_voxels``).
 
 Two marching cubes (Lorensen & Cline 1987) back ends give the same vertices: the default
-``"blocks"`` (``_mc.marching_cubes_blocks``: vectorised numpy over all cubes at once, one vertex
-per crossed grid edge, no merging), and ``"skimage"``: the cubes laid side by side on a lattice,
-separated by masked cells, in one call of scikit-image's Lewiner marching cubes (Lewiner et al.
-2003), whose vertices shared by neighbouring blocks are then merged on their grid edges.
+``"blocks"`` (``_mc.cell_edge_keys``: vectorised numpy over the cubes of a chunk of blocks at a
+time, on a few threads, one vertex per crossed grid edge, numbered by the block that owns the
+edge, no merging), and ``"skimage"``: the cubes laid side by side on a lattice, separated by
+masked cells, in one call of scikit-image's Lewiner marching cubes (Lewiner et al. 2003), whose
+vertices shared by neighbouring blocks are then merged on their grid edges.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
+import functools
+import os
 from typing import Optional
 
 import jax
@@ -25,7 +29,7 @@ import numpy as np
 import trimesh
 from skimage.measure import marching_cubes
 
-from ._mc import marching_cubes_blocks
+from ._mc import cell_edge_keys, decode_keys
 from ._volume import TsdfVolume
 
 __all__ = ["extract_mesh", "export_ply", "DEFAULT_MAX_SEEN_VOXELS"]
@@ -46,36 +50,58 @@ def _host_rows(x, n, bucket):
     return np.asarray(x)[:n] if on_cpu else np.asarray(x[:bucket])[:n]
 
 
+_OFFSETS = [(1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 0), (1, 0, 1), (0, 1, 1), (1, 1, 1)]
+
+
+def _host_pool(state: TsdfVolume):
+    """Host views of the allocated blocks: ``(n, C, B, B, B)`` pool, ``(n, 3)`` int64 block
+    coordinates and the ``(G^3,)`` block index."""
+    cfg = state.config
+    B = cfg.block_size
+    n = int(state.num_blocks)
+    bucket = min(cfg.capacity, 1 << int(np.ceil(np.log2(max(n, 1)))))  # few distinct slice shapes
+    pool = _host_rows(state.voxels, n, bucket)
+    pool = pool.reshape(n, pool.shape[1], B, B, B)
+    coords = _host_rows(state.block_coords, n, bucket).astype(np.int64)
+    return pool, coords, np.asarray(state.block_index)
+
+
+def _cubes(pool, coords, index, rows, channels, fill, G):
+    """``(len(channels), m, B+1, B+1, B+1)`` float32 cubes of the pool rows ``rows`` (a slice):
+    each block's voxels plus the first layer of its +x/+y/+z neighbours, ``fill[c]`` where a
+    neighbour is unallocated."""
+    B = pool.shape[-1]
+    own = pool[rows]
+    m = own.shape[0]
+    cube = np.empty((len(channels), m, B + 1, B + 1, B + 1), np.float32)
+    for c, ch in enumerate(channels):
+        cube[c, :, :B, :B, :B] = own[:, ch]
+    bc = coords[rows]
+    for off in _OFFSETS:  # every voxel of the +1 layers is written below, so no initial fill
+        nb = bc + np.array(off)
+        inside = np.all(nb < G, axis=1)
+        nb = np.minimum(nb, G - 1)
+        slot = np.where(inside, index[(nb[:, 0] * G + nb[:, 1]) * G + nb[:, 2]], -1)
+        have = (slot >= 0)[:, None, None, None]
+        # the neighbour's first layer along the offset axes, taken before gathering its blocks
+        sel = tuple(slice(0, 1) if o else slice(0, B) for o in off)
+        dst = tuple(slice(B, B + 1) if o else slice(0, B) for o in off)
+        src = np.maximum(slot, 0)
+        for c, ch in enumerate(channels):
+            part = pool[(slice(None), ch) + sel][src]
+            cube[(c, slice(None)) + dst] = np.where(have, part, fill[c])
+    return cube
+
+
 def _assemble_cubes(state: TsdfVolume, with_min_distance: bool = False):
     """Host copies of every allocated block's cube: ``(n, B+1, B+1, B+1)`` TSDF and weight (the
     block's voxels plus the first layer of its +x/+y/+z neighbours; weight 0 where a neighbour is
     unallocated), the same cube of ``min_distance`` (1 where unallocated) or None, and ``(n, 3)``
     block coordinates."""
     cfg = state.config
-    B, G = cfg.block_size, cfg.grid_blocks
-    n = int(state.num_blocks)
-    bucket = min(cfg.capacity, 1 << int(np.ceil(np.log2(max(n, 1)))))  # few distinct slice shapes
+    pool, coords, index = _host_pool(state)
     channels = [0, 1] + ([cfg.min_distance_channel] if with_min_distance else [])
-    fill = np.array([1.0, 0.0, 1.0][:len(channels)], np.float32)
-    pool = _host_rows(state.voxels, n, bucket)
-    vox = (pool[:, :2] if len(channels) == 2 else pool[:, channels]).reshape(n, len(channels), B, B, B)
-    coords = _host_rows(state.block_coords, n, bucket).astype(np.int64)
-    index = np.asarray(state.block_index)
-    cube = np.empty((len(channels), n, B + 1, B + 1, B + 1), np.float32)
-    cube[:] = fill[:, None, None, None, None]
-    cube[:, :, :B, :B, :B] = np.moveaxis(vox, 1, 0)
-    for off in [(1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 0), (1, 0, 1), (0, 1, 1), (1, 1, 1)]:
-        nb = coords + np.array(off)
-        inside = np.all(nb < G, axis=1)
-        nb = np.minimum(nb, G - 1)
-        slot = np.where(inside, index[(nb[:, 0] * G + nb[:, 1]) * G + nb[:, 2]], -1)
-        have = slot >= 0
-        # the neighbour's first layer along the offset axes, taken before gathering its blocks
-        sel = tuple(slice(0, 1) if o else slice(0, B) for o in off)
-        dst = tuple(slice(B, B + 1) if o else slice(0, B) for o in off)
-        part = vox[(slice(None), slice(None)) + sel][np.maximum(slot, 0)]
-        part = np.where(have[:, None, None, None, None], part, fill[None, :, None, None, None])
-        cube[(slice(None), slice(None)) + dst] = np.moveaxis(part, 1, 0)
+    cube = _cubes(pool, coords, index, slice(None), channels, [1.0, 0.0, 1.0], cfg.grid_blocks)
     return cube[0], cube[1], (cube[2] if with_min_distance else None), coords
 
 
@@ -103,46 +129,131 @@ def _padded_call(fn, state, points):
     return np.asarray(fn(state, jnp.asarray(padded)))[:n]
 
 
-def _vertex_normals(vertices, faces):
-    """Area-weighted unit vertex normals of an oriented mesh (zero-area neighbourhoods: +z)."""
-    p0, p1, p2 = (vertices[faces[:, k]] for k in range(3))
-    a, b = (p1 - p0).T, (p2 - p0).T
-    fn = (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
-    idx = faces.reshape(-1)
-    nrm = np.stack([np.bincount(idx, np.repeat(f, 3), minlength=len(vertices)) for f in fn], -1)
-    length = np.linalg.norm(nrm, axis=1, keepdims=True)
-    return np.where(length > 0, nrm / np.where(length > 0, length, 1.0), np.array([0.0, 0.0, 1.0]))
-
-
-def _cell_max_over_crossed_edges(tsdf, edge_value):
-    """``(n, B, B, B)``: per cell, the largest ``edge_value(lo, hi)`` (the values at an edge's two
-    ends, broadcast arrays) over those of its 12 edges whose TSDF ends differ in sign (0 for a
-    cell the surface does not cross), from ``(n, B+1, B+1, B+1)`` tiles."""
-    neg = tsdf < 0
-    out = None
+def _cells_where_crossed_edges_ok(neg, edge_ok):
+    """``(n, B, B, B)`` bool: per cell, whether ``edge_ok(lo, hi)`` (bool, from the index
+    tuples of an edge's two ends in ``(n, B+1, B+1, B+1)`` tiles) holds on all of its 12 edges
+    whose ends differ in sign (True for a cell the surface does not cross)."""
+    bad_cell = None
     for axis in (1, 2, 3):
         lo, hi = [slice(None)] * 4, [slice(None)] * 4
         lo[axis], hi[axis] = slice(0, -1), slice(1, None)
         lo, hi = tuple(lo), tuple(hi)
-        step = np.where(neg[lo] != neg[hi], edge_value(lo, hi), 0.0)
-        for other in (1, 2, 3):  # the cell's 4 edges along `axis`: the max over the other two axes
+        bad = (neg[lo] != neg[hi]) & ~edge_ok(lo, hi)
+        for other in (1, 2, 3):  # the cell's 4 edges along `axis`: any over the other two axes
             if other != axis:
                 lo, hi = [slice(None)] * 4, [slice(None)] * 4
                 lo[other], hi[other] = slice(0, -1), slice(1, None)
-                step = np.maximum(step[tuple(lo)], step[tuple(hi)])
-        out = step if out is None else np.maximum(out, step)
-    return out
+                bad = bad[tuple(lo)] | bad[tuple(hi)]
+        bad_cell = bad if bad_cell is None else bad_cell | bad
+    return ~bad_cell
 
 
-def _cell_max_step(tsdf):
-    """``(n, B, B, B)``: per cell, the largest TSDF difference along its crossed edges."""
-    return _cell_max_over_crossed_edges(tsdf, lambda lo, hi: np.abs(tsdf[hi] - tsdf[lo]))
+def _chunk_surface(pool, coords, index, G, rows, channels, weight_threshold, max_edge_step, max_seen, seen_inside):
+    """``_blocks_surface`` on the pool rows ``rows`` (a slice): its used grid edges as global keys
+    (``(((row * B + i) * B + j) * B + k) * 3 + axis`` for the owner block's pool row and the
+    edge's lower voxel there), their positions (voxel coordinates), its triangles as indices into
+    those edges, and the triangles' area-weighted normals; None when it has no triangle."""
+    B = pool.shape[-1]
+    T = B + 1
+    start = rows.start
+    with_md = len(channels) > 2
+    cube = _cubes(pool, coords, index, rows, channels, [1.0, 0.0, 1.0], G)
+    tsdf, weight = cube[0], cube[1]
+    md = cube[2] if with_md else None
+    if seen_inside is not None:
+        tsdf = np.minimum(tsdf, md - np.float32(seen_inside))
+    observed = weight > weight_threshold
+    neg = tsdf < 0
+    keep = np.flatnonzero(np.any(observed & neg, axis=(1, 2, 3)) & np.any(observed & ~neg, axis=(1, 2, 3)))
+    if len(keep) == 0:
+        return None
+    tsdf, observed, neg = tsdf[keep], observed[keep], neg[keep]
+    cell_valid = None
+    if max_edge_step is not None:
+        cell_valid = _cells_where_crossed_edges_ok(neg, lambda lo, hi: np.abs(tsdf[hi] - tsdf[lo]) <= max_edge_step)
+    if max_seen is not None:
+        near = md[keep] <= max_seen
+        seen = _cells_where_crossed_edges_ok(neg, lambda lo, hi: near[lo] | near[hi])
+        cell_valid = seen if cell_valid is None else cell_valid & seen
+    key = cell_edge_keys(tsdf, observed, B, cell_valid)
+    if len(key) == 0:
+        return None
+    used = np.zeros(len(keep) * T ** 3 * 3, bool)
+    used[key] = True
+    where = np.flatnonzero(used)
+    tile, g, ax = decode_keys(where, B)
+    row = start + keep[tile]
+    # Positions: linear interpolation along the edge, in this tile's cube (which holds both
+    # ends; the same voxels' values as in their owner's).
+    step = np.eye(3, dtype=np.int64)[ax]
+    v0 = tsdf[tile, g[:, 0], g[:, 1], g[:, 2]].astype(np.float64)
+    g1 = g + step
+    v1 = tsdf[tile, g1[:, 0], g1[:, 1], g1[:, 2]].astype(np.float64)
+    pos = (coords[row] * B + g).astype(np.float64)
+    pos += step * (v0 / np.where(v0 != v1, v0 - v1, 1.0))[:, None]
+    # Each used edge's global key: its owner block's pool row (the block holding its lower
+    # voxel; an edge on a tile's +x/+y/+z face belongs to that neighbour), local voxel, axis.
+    spill = g >= B
+    need = np.flatnonzero(spill.any(1))
+    if len(need):
+        nb = coords[row[need]] + spill[need]
+        row[need] = index[(nb[:, 0] * G + nb[:, 1]) * G + nb[:, 2]]  # allocated: both ends observed
+        g[need] -= spill[need] * B
+    gkey = (((row * B + g[:, 0]) * B + g[:, 1]) * B + g[:, 2]) * 3 + ax
+    vid = np.empty(len(used), np.int32)  # read only at used entries
+    vid[where] = np.arange(len(where), dtype=np.int32)
+    tri = vid[key].reshape(-1, 3)
+    # area-weighted face normals (unnormalised), towards positive values
+    p0 = pos[tri[:, 0]]
+    a, b = pos[tri[:, 1]] - p0, pos[tri[:, 2]] - p0
+    normal = np.empty_like(a)  # a x b, by columns (np.cross took ~3x as long)
+    for k in range(3):
+        u, v = (k + 1) % 3, (k + 2) % 3
+        np.subtract(a[:, u] * b[:, v], a[:, v] * b[:, u], out=normal[:, k])
+    return gkey, pos, tri, normal
 
 
-def _cell_max_seen(tsdf, min_distance):
-    """``(n, B, B, B)``: per cell, over its crossed edges, the largest of the edges' smaller
-    ``min_distance`` of their two ends (how close a view saw a surface near each crossing)."""
-    return _cell_max_over_crossed_edges(tsdf, lambda lo, hi: np.minimum(min_distance[lo], min_distance[hi]))
+
+def _blocks_surface(state: TsdfVolume, weight_threshold, max_edge_step, max_seen, seen_inside, chunk=1024,
+                    workers=None):
+    """The ``"blocks"`` back end, ``chunk`` blocks at a time (small temporaries, reused; the
+    whole-volume cubes of a 512^3 bunny were ~0.3 GB of fresh memory): ``(V, 3)`` float64
+    vertices in voxel coordinates, ``(F, 3)`` int64 faces and ``(V, 3)`` unit vertex normals (the
+    area-weighted face normals; +z where they cancel), or None when there is no surface.
+    The thresholds are in TSDF units (None: off). ``workers`` threads (None: up to 4, one per
+    core) mesh the chunks; the result does not depend on ``chunk`` or ``workers``."""
+    cfg = state.config
+    pool, coords, index = _host_pool(state)
+    n = len(coords)
+    with_md = max_seen is not None or seen_inside is not None
+    channels = [0, 1] + ([cfg.min_distance_channel] if with_md else [])
+    chunk_surface = functools.partial(_chunk_surface, pool, coords, index, cfg.grid_blocks, channels=channels,
+                                      weight_threshold=weight_threshold, max_edge_step=max_edge_step,
+                                      max_seen=max_seen, seen_inside=seen_inside)
+    # numpy releases the GIL in its loops: chunks on a few threads, results in chunk order.
+    chunks = [slice(start, min(n, start + chunk)) for start in range(0, n, chunk)]
+    workers = min(len(chunks), max(1, min(4, os.cpu_count() or 1) if workers is None else workers))
+    if workers > 1:
+        with concurrent.futures.ThreadPoolExecutor(workers) as ex:
+            parts = [p for p in ex.map(chunk_surface, chunks) if p is not None]
+    else:
+        parts = [p for p in map(chunk_surface, chunks) if p is not None]
+    if not parts:
+        return None
+    offsets = np.cumsum([0] + [len(p[0]) for p in parts])
+    _, first, inverse = np.unique(np.concatenate([p[0] for p in parts]), return_index=True, return_inverse=True)
+    verts = np.concatenate([p[1] for p in parts])[first]
+    inverse = inverse.reshape(-1).astype(np.int32)
+    faces = np.concatenate([inverse[p[2] + o] for p, o in zip(parts, offsets)]).astype(np.int64)
+    normal = np.concatenate([p[3] for p in parts])
+    V = len(verts)
+    nrm = np.zeros((V, 3))
+    for k in range(3):  # vertex normals: the sum of the adjacent faces' area-weighted normals
+        for c in range(3):
+            nrm[:, c] += np.bincount(faces[:, k], normal[:, c], minlength=V)
+    length = np.linalg.norm(nrm, axis=1, keepdims=True)
+    normals = np.where(length > 0, nrm / np.where(length > 0, length, 1.0), np.array([0.0, 0.0, 1.0]))
+    return verts, faces, normals
 
 
 def _skimage_cubes(tsdf, observed, coords, B, R, cell_valid=None):
@@ -188,7 +299,7 @@ def _skimage_cubes(tsdf, observed, coords, B, R, cell_valid=None):
     return grid, faces, normals
 
 
-def extract_mesh(state: TsdfVolume, *, weight_threshold: float = 0.0, method: str = "skimage",
+def extract_mesh(state: TsdfVolume, *, weight_threshold: float = 0.0, method: str = "blocks",
                  max_edge_step: Optional[float] = None, max_seen_voxels: Optional[float] = None,
                  seen_inside_voxels: float = 0.0) -> trimesh.Trimesh:
     """Extracts the zero level set as a triangle mesh.
@@ -201,12 +312,16 @@ def extract_mesh(state: TsdfVolume, *, weight_threshold: float = 0.0, method: st
             "behind" samples (``behind_weight`` per frame) out of the mesh: where a few views see
             the far side of a sheet (an open mesh seen from inside), they otherwise flip some of
             those voxels and leave small bubbles about ``mu`` behind the surface.
-        method: ``"skimage"`` (default): scikit-image's Lewiner marching cubes on the blocks
-            laid side by side, then merged; ``"blocks"``: this package's vectorised marching
-            cubes over the blocks (``jmvps.tsdf._mc``, a generated Lorensen & Cline table, one
-            vertex per grid edge; not shown faster than scikit-image yet: 0.62-0.84 s vs
-            0.51-0.73 s CPU on the beetle in one loaded run). Both mesh the same cells and put
-            the vertices at the same places; they differ only in how ambiguous cells are split.
+        method: ``"blocks"`` (default): this package's vectorised marching cubes over the
+            blocks (``jmvps.tsdf._mc``, a generated Lorensen & Cline table, one vertex per grid
+            edge), a chunk of blocks at a time on up to 4 threads; ``"skimage"``: scikit-image's
+            Lewiner marching cubes on the blocks laid side by side, then merged. Both mesh the
+            same cells and put the vertices at the same places; they differ only in how
+            ambiguous cells are split and in the normals (area-weighted face normals / the TSDF
+            gradient). Measured on the 36-view GT fusion of the Stanford bunny at 512^3 (586k
+            vertices, 2 cores, fresh process, 5 runs): blocks 1.05 s median on the first call
+            (0.73-1.1 s; 0.68 s on later calls), skimage 1.83 s (1.10 s); before the chunked
+            version, blocks took 1.61 s (0.86 s).
         max_edge_step: a cell is meshed only if, along each of its edges that the surface
             crosses (ends of opposite sign), the two voxels' signed distances differ by at most
             this many voxels (None: no limit). In a distance field they differ by at most one
@@ -264,7 +379,7 @@ def extract_mesh(state: TsdfVolume, *, weight_threshold: float = 0.0, method: st
     if method not in ("blocks", "skimage"):
         raise ValueError(f"method must be 'blocks' or 'skimage', got {method!r}")
     cfg = state.config
-    B, G = cfg.block_size, cfg.grid_blocks
+    B = cfg.block_size
     empty = trimesh.Trimesh(vertices=np.zeros((0, 3)), faces=np.zeros((0, 3), np.int64), process=False)
     if max_seen_voxels is None:
         max_seen_voxels = DEFAULT_MAX_SEEN_VOXELS if cfg.track_min_distance else np.inf
@@ -274,42 +389,39 @@ def extract_mesh(state: TsdfVolume, *, weight_threshold: float = 0.0, method: st
         raise ValueError("max_seen_voxels and seen_inside_voxels need a volume with TsdfConfig(track_min_distance=True)")
     if int(state.num_blocks) == 0:
         return empty
-    tsdf, weight, min_distance, coords = _assemble_cubes(state, seen_limit or seen_inside)
-    if seen_inside:
-        tsdf = np.minimum(tsdf, min_distance - np.float32(float(seen_inside_voxels) / cfg.truncation_voxels))
-    observed = weight > weight_threshold
-    neg = tsdf < 0
-    keep = np.any(observed & neg, axis=(1, 2, 3)) & np.any(observed & ~neg, axis=(1, 2, 3))
-    tsdf, observed, coords = tsdf[keep], observed[keep], coords[keep]
-    if len(coords) == 0:
-        return empty
-    cell_valid = None
-    if max_edge_step is not None:
-        cell_valid = _cell_max_step(tsdf) <= float(max_edge_step) / cfg.truncation_voxels
-    if seen_limit:
-        seen = _cell_max_seen(tsdf, min_distance[keep]) <= float(max_seen_voxels) / cfg.truncation_voxels
-        cell_valid = seen if cell_valid is None else cell_valid & seen
-    if method == "skimage":
+    mu = cfg.truncation_voxels
+    if method == "blocks":
+        surface = _blocks_surface(state, weight_threshold,
+                                  None if max_edge_step is None else float(max_edge_step) / mu,
+                                  float(max_seen_voxels) / mu if seen_limit else None,
+                                  float(seen_inside_voxels) / mu if seen_inside else None)
+        if surface is None:
+            return empty
+        grid, faces, normals = surface
+    else:
+        tsdf, weight, min_distance, coords = _assemble_cubes(state, seen_limit or seen_inside)
+        if seen_inside:
+            tsdf = np.minimum(tsdf, min_distance - np.float32(float(seen_inside_voxels) / mu))
+        observed = weight > weight_threshold
+        neg = tsdf < 0
+        keep = np.any(observed & neg, axis=(1, 2, 3)) & np.any(observed & ~neg, axis=(1, 2, 3))
+        tsdf, observed, coords = tsdf[keep], observed[keep], coords[keep]
+        if len(coords) == 0:
+            return empty
+        cell_valid = None
+        neg = neg[keep]
+        if max_edge_step is not None:
+            limit = float(max_edge_step) / mu
+            cell_valid = _cells_where_crossed_edges_ok(neg, lambda lo, hi: np.abs(tsdf[hi] - tsdf[lo]) <= limit)
+        if seen_limit:
+            near = min_distance[keep] <= float(max_seen_voxels) / mu
+            seen = _cells_where_crossed_edges_ok(neg, lambda lo, hi: near[lo] | near[hi])
+            cell_valid = seen if cell_valid is None else cell_valid & seen
         try:
             grid, faces, normals = _skimage_cubes(tsdf, observed, coords, B, cfg.resolution + 2, cell_valid)
         except (ValueError, RuntimeError):
             return empty
-    else:
-        lookup = np.full(G**3, -1, np.int64)
-        lookup[(coords[:, 0] * G + coords[:, 1]) * G + coords[:, 2]] = np.arange(len(coords))
-
-        def tile_of(bc):
-            inside = np.all((bc >= 0) & (bc < G), axis=1)
-            bc = np.clip(bc, 0, G - 1)
-            return np.where(inside, lookup[(bc[:, 0] * G + bc[:, 1]) * G + bc[:, 2]], -1)
-
-        grid, faces = marching_cubes_blocks(tsdf, observed, coords, B, tile_of, cell_valid)
-        if len(faces) == 0:
-            return empty
-        normals = None
     vertices = np.asarray(state.origin, np.float64) + (grid + 0.5) * float(state.voxel_size)
-    if normals is None:
-        normals = _vertex_normals(vertices, faces)
     if cfg.fuse_normals or cfg.colour_channels:
         attrs = _padded_call(_sample_attributes, state, vertices).astype(np.float64)
     if cfg.fuse_normals:

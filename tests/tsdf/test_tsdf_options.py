@@ -378,6 +378,25 @@ def fused_sphere():
     return state
 
 
+def test_blocks_mesh_independent_of_chunks_and_threads(fused_sphere):
+    """The "blocks" back end meshes the pool a chunk of blocks at a time on a few threads; edges on
+    a chunk's boundary belong to blocks of other chunks. Any chunking gives the same mesh."""
+    from jmvps.tsdf import _mesh
+
+    assert int(fused_sphere.num_blocks) > 20
+    for step in (None, 0.5):  # with max_edge_step the cells are filtered per chunk too
+        ref = _mesh._blocks_surface(fused_sphere, 0.0, step, None, None, chunk=1 << 20, workers=1)
+        for chunk, workers in ((5, 1), (7, 3), (1, 2)):
+            got = _mesh._blocks_surface(fused_sphere, 0.0, step, None, None, chunk=chunk, workers=workers)
+            for a, b in zip(ref, got):
+                np.testing.assert_array_equal(a, b)
+    # and extract_mesh's mesh is that one
+    mesh = tsdf.extract_mesh(fused_sphere, method="blocks")
+    verts, faces, _ = _mesh._blocks_surface(fused_sphere, 0.0, None, None, None, chunk=3, workers=2)
+    np.testing.assert_array_equal(mesh.faces, faces)
+    np.testing.assert_allclose(mesh.vertices, np.asarray(fused_sphere.origin) + (verts + 0.5) * float(fused_sphere.voxel_size))
+
+
 def test_blocks_marching_cubes_matches_skimage(fused_sphere):
     ours = tsdf.extract_mesh(fused_sphere, method="blocks")
     ref = tsdf.extract_mesh(fused_sphere, method="skimage")
