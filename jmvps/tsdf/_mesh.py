@@ -319,9 +319,11 @@ def extract_mesh(state: TsdfVolume, *, weight_threshold: float = 0.0, method: st
             same cells and put the vertices at the same places; they differ only in how
             ambiguous cells are split and in the normals (area-weighted face normals / the TSDF
             gradient). Measured on the 36-view GT fusion of the Stanford bunny at 512^3 (586k
-            vertices, 2 cores, fresh process, 5 runs): blocks 1.05 s median on the first call
-            (0.73-1.1 s; 0.68 s on later calls), skimage 1.83 s (1.10 s); before the chunked
-            version, blocks took 1.61 s (0.86 s).
+            vertices, 2 cores, a fresh process per call, median of 5, noisy VM): blocks 0.84 s on
+            the first call and 0.58 s on later ones (the unchunked version before it: 1.61 /
+            0.86 s, same mesh); in a later run blocks 1.05 / 0.68 s, skimage 1.83 / 1.10 s.
+            ``evaluate/eval_tsdf.py`` (first call after the 36 integrations): 0.24-0.61 s on the
+            five shared meshes (198k-586k vertices), Open3D's 0.27-0.37 s.
         max_edge_step: a cell is meshed only if, along each of its edges that the surface
             crosses (ends of opposite sign), the two voxels' signed distances differ by at most
             this many voxels (None: no limit). In a distance field they differ by at most one
