@@ -213,7 +213,6 @@ def _chunk_surface(pool, coords, index, G, rows, channels, weight_threshold, max
     return gkey, pos, tri, normal
 
 
-
 def _blocks_surface(state: TsdfVolume, weight_threshold, max_edge_step, max_seen, seen_inside, chunk=1024,
                     workers=None):
     """The ``"blocks"`` back end, ``chunk`` blocks at a time (small temporaries, reused; the
