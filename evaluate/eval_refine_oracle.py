@@ -12,7 +12,19 @@ combination of
 - prior: the run's network prior or the true depth,
 - cuts: none (the pipeline), the true occluding edges (neighbours whose true depths differ by
   more than ``--jump`` in log depth, left out of the normal term; ``refine_depth(cuts=)``) or the
-  edges the LED ring's cast shadows show (``jmvps.refine.shadow_edges`` on the view's images).
+  edges the LED ring's cast shadows show (``jmvps.refine.shadow_edges`` on the view's images),
+  or the *limb* edges of the run's normals (``limb_cuts``: neighbours of which one sees its
+  surface within ``--limb-cos`` of grazing, i.e. ``n . -r/|r| < limb_cos``, while the two
+  normals differ by more than ``--limb-angle`` degrees: the foreground side of an occluding
+  contour, whose normal is perpendicular to the ray, next to a surface behind it).
+
+Measured (session 14, the Stanford bunny's Table-1 run ``stanford-bunny-ours+MVR``, views 0 / 5 /
+30, defaults 0.3 and 30 deg): the limb rule finds 210 / 153 / 313 pairs, of which 157 / 96 / 127
+are true edges (of 537 / 386 / 852): precise enough on view 0, but a quarter of the true edges
+at most. With the run's normals and the true depth as prior, RMS no cuts / limb / true: 7.38 /
+5.16 / 0.89 mm, 3.69 / 3.77 / 0.48, 5.11 / 4.88 / 0.17; with the network prior the limb cuts change
+nothing (11.64 -> 11.47, 3.76 -> 3.86, 8.69 -> 8.66 mm), and even the true cuts leave 13.4 / 1.0 /
+8.6 mm: the regions' offsets come from the prior.
 
 Printed per combination: the depth error after the view's median scale, RMS and median absolute
 (mm, over the view's mask), and the RMS left after a plane fitted to the error. Written as JSON
@@ -57,6 +69,18 @@ def true_cuts(truth, mask, jump):
     return np.asarray(refine.pair_cuts(ch, cv)), int(ch.sum() + cv.sum())
 
 
+def limb_cuts(normals, mask, rays, limb_cos, limb_angle_deg):
+    """``(cuts, pairs)``: neighbour pairs (inside ``mask``) with a grazing pixel (the normal within
+    ``limb_cos`` of perpendicular to the ray) whose two normals differ by more than the angle."""
+    r = rays / np.linalg.norm(rays, axis=-1, keepdims=True)
+    grazing = mask & (np.sum(-normals * r, -1) < limb_cos)
+    cos_max = np.cos(np.radians(limb_angle_deg))
+    ch = (mask[:, 1:] & mask[:, :-1] & (grazing[:, 1:] | grazing[:, :-1])
+          & (np.sum(normals[:, 1:] * normals[:, :-1], -1) < cos_max))
+    cv = mask[1:] & mask[:-1] & (grazing[1:] | grazing[:-1]) & (np.sum(normals[1:] * normals[:-1], -1) < cos_max)
+    return np.asarray(refine.pair_cuts(ch, cv)), int(ch.sum() + cv.sum())
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("run", type=pathlib.Path)
@@ -68,6 +92,8 @@ def main(argv=None):
                     help="the run's --seed (as the CLI's, it also draws a procedural object's shape)")
     ap.add_argument("--meshes", default=et.MESH_DIR)
     ap.add_argument("--jump", type=float, default=0.02, help="log-depth step between neighbours that counts as an edge")
+    ap.add_argument("--limb-cos", type=float, default=0.3, help="limb_cuts: grazing below this cosine to the ray")
+    ap.add_argument("--limb-angle", type=float, default=30.0, help="limb_cuts: and normals this many degrees apart")
     ap.add_argument("--out", type=pathlib.Path, default=None)
     args = ap.parse_args(argv)
     ck = args.run / "checkpoint" / "views"
@@ -91,11 +117,16 @@ def main(argv=None):
         sh, sv = refine.shadow_edges(jnp.asarray(cap.views[j].images, jnp.float32), jnp.asarray(mask),
                                      jnp.asarray(cap.led_positions, jnp.float32), jnp.asarray(K))
         shadow = np.asarray(refine.pair_cuts(sh, sv))
-        all_cuts = {"none": None, "true": cuts, "shadow": shadow}
+        limb, n_limb = limb_cuts(z["normals"].astype(np.float64), mask, rays, args.limb_cos, args.limb_angle)
+        all_cuts = {"none": None, "true": cuts, "shadow": shadow, "limb": limb}
         row = dict(view=j, true_cut_pairs=n_cuts, stored=depth_errors(z["depth"].astype(np.float64), g.depth, g.mask, rays))
         row["shadow_cut_pairs"] = int(shadow.sum())
+        row["limb_cut_pairs"] = n_limb
+        both = np.asarray(cuts) & limb
+        row["limb_cut_pairs_also_true"] = int(both.sum())
         print(f"view {j}: the run's refined depth: rms {row['stored']['rms_mm']:.2f} mm, median |e| "
-              f"{row['stored']['median_abs_mm']:.2f} mm ({n_cuts} true edge pairs, {int(shadow.sum())} shadow-edge pairs)",
+              f"{row['stored']['median_abs_mm']:.2f} mm ({n_cuts} true edge pairs, {int(shadow.sum())} shadow-edge pairs, "
+              f"{n_limb} limb pairs of which {row['limb_cut_pairs_also_true']} true)",
               flush=True)
         normals = {"run": (z["normals"], z["confidence"]), "true": (g.normals, np.ones(mask.shape))}
         priors = {"network": prior, "true": np.where(mask, g.depth, 1.0)}
