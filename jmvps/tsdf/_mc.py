@@ -119,7 +119,7 @@ def cell_edge_keys(values, valid, block_size: int, cell_valid=None):
 
     Returns:
         ``(3 F,)`` int64 keys, three per triangle (oriented towards positive values), in cell
-        order: ``((tile * T + i) * T + j) * T + k) * 3 + axis`` for the edge from voxel
+        order: ``(((tile * T + i) * T + j) * T + k) * 3 + axis`` for the edge from voxel
         ``(i, j, k)`` of the tile (in ``[0, B]``: ``B`` is the neighbours' layer) along ``axis``.
     """
     n = values.shape[0]
