@@ -305,9 +305,9 @@ def extract_mesh(state: TsdfVolume, *, weight_threshold: float = 0.0, method: st
 
     Args:
         state: the volume.
-        weight_threshold: a cell is meshed only if its 8 voxels have weight above this. With a
-            reduced-weight band behind the surface (``TsdfConfig.behind_voxels``), a threshold of
-            about half one frame's weight (0.5 for unit weights) keeps voxels seen only by deep
+        weight_threshold: a cell is meshed only if its 8 voxels have weight above this (>= 0;
+            unallocated voxels have weight 0). With a reduced-weight band behind the surface
+            (``TsdfConfig.behind_voxels``), a threshold of about half one frame's weight (0.5 for unit weights) keeps voxels seen only by deep
             "behind" samples (``behind_weight`` per frame) out of the mesh: where a few views see
             the far side of a sheet (an open mesh seen from inside), they otherwise flip some of
             those voxels and leave small bubbles about ``mu`` behind the surface.
@@ -379,6 +379,8 @@ def extract_mesh(state: TsdfVolume, *, weight_threshold: float = 0.0, method: st
     """
     if method not in ("blocks", "skimage"):
         raise ValueError(f"method must be 'blocks' or 'skimage', got {method!r}")
+    if not float(weight_threshold) >= 0.0:  # below 0, unobserved (unallocated) voxels would count as seen
+        raise ValueError(f"weight_threshold must be >= 0, got {weight_threshold!r}")
     cfg = state.config
     B = cfg.block_size
     empty = trimesh.Trimesh(vertices=np.zeros((0, 3)), faces=np.zeros((0, 3), np.int64), process=False)

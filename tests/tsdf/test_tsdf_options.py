@@ -418,3 +418,6 @@ def test_blocks_marching_cubes_matches_skimage(fused_sphere):
     assert angle(ours) <= angle(ref)
     with pytest.raises(ValueError, match="method"):
         tsdf.extract_mesh(fused_sphere, method="lewiner")
+    for bad in (-0.5, float("nan")):  # unobserved voxels would count as seen
+        with pytest.raises(ValueError, match="weight_threshold"):
+            tsdf.extract_mesh(fused_sphere, weight_threshold=bad)
