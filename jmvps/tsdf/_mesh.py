@@ -307,8 +307,9 @@ def extract_mesh(state: TsdfVolume, *, weight_threshold: float = 0.0, method: st
         state: the volume.
         weight_threshold: a cell is meshed only if its 8 voxels have weight above this (>= 0;
             unallocated voxels have weight 0). With a reduced-weight band behind the surface
-            (``TsdfConfig.behind_voxels``), a threshold of about half one frame's weight (0.5 for unit weights) keeps voxels seen only by deep
-            "behind" samples (``behind_weight`` per frame) out of the mesh: where a few views see
+            (``TsdfConfig.behind_voxels``), a threshold of about half one frame's weight (0.5
+            for unit weights) keeps voxels seen only by deep "behind" samples
+            (``behind_weight`` per frame) out of the mesh: where a few views see
             the far side of a sheet (an open mesh seen from inside), they otherwise flip some of
             those voxels and leave small bubbles about ``mu`` behind the surface.
         method: ``"blocks"`` (default): this package's vectorised marching cubes over the
