@@ -93,18 +93,6 @@ def _cubes(pool, coords, index, rows, channels, fill, G):
     return cube
 
 
-def _assemble_cubes(state: TsdfVolume, with_min_distance: bool = False):
-    """Host copies of every allocated block's cube: ``(n, B+1, B+1, B+1)`` TSDF and weight (the
-    block's voxels plus the first layer of its +x/+y/+z neighbours; weight 0 where a neighbour is
-    unallocated), the same cube of ``min_distance`` (1 where unallocated) or None, and ``(n, 3)``
-    block coordinates."""
-    cfg = state.config
-    pool, coords, index = _host_pool(state)
-    channels = [0, 1] + ([cfg.min_distance_channel] if with_min_distance else [])
-    cube = _cubes(pool, coords, index, slice(None), channels, [1.0, 0.0, 1.0], cfg.grid_blocks)
-    return cube[0], cube[1], (cube[2] if with_min_distance else None), coords
-
-
 @jax.jit
 def _sample_attributes(state: TsdfVolume, verts_world):
     """Attributes of the nearest voxel of each vertex (``(N, A)``), from the packed pool."""
@@ -148,25 +136,19 @@ def _cells_where_crossed_edges_ok(neg, edge_ok):
     return ~bad_cell
 
 
-def _chunk_surface(pool, coords, index, G, rows, channels, weight_threshold, max_edge_step, max_seen, seen_inside):
-    """``_blocks_surface`` on the pool rows ``rows`` (a slice): its used grid edges as global keys
-    (``(((row * B + i) * B + j) * B + k) * 3 + axis`` for the owner block's pool row and the
-    edge's lower voxel there), their positions (voxel coordinates), its triangles as indices into
-    those edges, and the triangles' area-weighted normals; None when it has no triangle."""
-    B = pool.shape[-1]
-    T = B + 1
-    start = rows.start
-    with_md = len(channels) > 2
-    cube = _cubes(pool, coords, index, rows, channels, [1.0, 0.0, 1.0], G)
+def _surface_tiles(cube, weight_threshold, max_edge_step, max_seen, seen_inside):
+    """The tiles of ``_cubes``' ``(tsdf, weight[, min_distance])`` that hold a sign change between
+    observed voxels: ``(keep, tsdf, observed, cell_valid)``, the kept tile indices, their field
+    (with ``seen_inside``: ``min(tsdf, min_distance - seen_inside)``) and observed voxels
+    (weight above the threshold), and the cells the ``max_edge_step`` / ``max_seen`` filters allow
+    (None: all). Thresholds in TSDF units, None = off."""
     tsdf, weight = cube[0], cube[1]
-    md = cube[2] if with_md else None
+    md = cube[2] if len(cube) > 2 else None
     if seen_inside is not None:
         tsdf = np.minimum(tsdf, md - np.float32(seen_inside))
     observed = weight > weight_threshold
     neg = tsdf < 0
     keep = np.flatnonzero(np.any(observed & neg, axis=(1, 2, 3)) & np.any(observed & ~neg, axis=(1, 2, 3)))
-    if len(keep) == 0:
-        return None
     tsdf, observed, neg = tsdf[keep], observed[keep], neg[keep]
     cell_valid = None
     if max_edge_step is not None:
@@ -175,6 +157,21 @@ def _chunk_surface(pool, coords, index, G, rows, channels, weight_threshold, max
         near = md[keep] <= max_seen
         seen = _cells_where_crossed_edges_ok(neg, lambda lo, hi: near[lo] | near[hi])
         cell_valid = seen if cell_valid is None else cell_valid & seen
+    return keep, tsdf, observed, cell_valid
+
+
+def _chunk_surface(pool, coords, index, G, rows, channels, weight_threshold, max_edge_step, max_seen, seen_inside):
+    """``_blocks_surface`` on the pool rows ``rows`` (a slice): its used grid edges as global keys
+    (``(((row * B + i) * B + j) * B + k) * 3 + axis`` for the owner block's pool row and the
+    edge's lower voxel there), their positions (voxel coordinates), its triangles as indices into
+    those edges, and the triangles' area-weighted normals; None when it has no triangle."""
+    B = pool.shape[-1]
+    T = B + 1
+    start = rows.start
+    cube = _cubes(pool, coords, index, rows, channels, [1.0, 0.0, 1.0], G)
+    keep, tsdf, observed, cell_valid = _surface_tiles(cube, weight_threshold, max_edge_step, max_seen, seen_inside)
+    if len(keep) == 0:
+        return None
     key = cell_edge_keys(tsdf, observed, B, cell_valid)
     if len(key) == 0:
         return None
@@ -394,35 +391,23 @@ def extract_mesh(state: TsdfVolume, *, weight_threshold: float = 0.0, method: st
     if int(state.num_blocks) == 0:
         return empty
     mu = cfg.truncation_voxels
+    limits = (None if max_edge_step is None else float(max_edge_step) / mu,  # TSDF units
+              float(max_seen_voxels) / mu if seen_limit else None,
+              float(seen_inside_voxels) / mu if seen_inside else None)
     if method == "blocks":
-        surface = _blocks_surface(state, weight_threshold,
-                                  None if max_edge_step is None else float(max_edge_step) / mu,
-                                  float(max_seen_voxels) / mu if seen_limit else None,
-                                  float(seen_inside_voxels) / mu if seen_inside else None)
+        surface = _blocks_surface(state, weight_threshold, *limits)
         if surface is None:
             return empty
         grid, faces, normals = surface
     else:
-        tsdf, weight, min_distance, coords = _assemble_cubes(state, seen_limit or seen_inside)
-        if seen_inside:
-            tsdf = np.minimum(tsdf, min_distance - np.float32(float(seen_inside_voxels) / mu))
-        observed = weight > weight_threshold
-        neg = tsdf < 0
-        keep = np.any(observed & neg, axis=(1, 2, 3)) & np.any(observed & ~neg, axis=(1, 2, 3))
-        tsdf, observed, coords = tsdf[keep], observed[keep], coords[keep]
-        if len(coords) == 0:
+        pool, coords, index = _host_pool(state)
+        channels = [0, 1] + ([cfg.min_distance_channel] if seen_limit or seen_inside else [])
+        cube = _cubes(pool, coords, index, slice(None), channels, [1.0, 0.0, 1.0], cfg.grid_blocks)
+        keep, tsdf, observed, cell_valid = _surface_tiles(cube, weight_threshold, *limits)
+        if len(keep) == 0:
             return empty
-        cell_valid = None
-        neg = neg[keep]
-        if max_edge_step is not None:
-            limit = float(max_edge_step) / mu
-            cell_valid = _cells_where_crossed_edges_ok(neg, lambda lo, hi: np.abs(tsdf[hi] - tsdf[lo]) <= limit)
-        if seen_limit:
-            near = min_distance[keep] <= float(max_seen_voxels) / mu
-            seen = _cells_where_crossed_edges_ok(neg, lambda lo, hi: near[lo] | near[hi])
-            cell_valid = seen if cell_valid is None else cell_valid & seen
         try:
-            grid, faces, normals = _skimage_cubes(tsdf, observed, coords, B, cfg.resolution + 2, cell_valid)
+            grid, faces, normals = _skimage_cubes(tsdf, observed, coords[keep], B, cfg.resolution + 2, cell_valid)
         except (ValueError, RuntimeError):
             return empty
     vertices = np.asarray(state.origin, np.float64) + (grid + 0.5) * float(state.voxel_size)
