@@ -12,7 +12,9 @@ into a 512^3-equivalent volume over the first view's bounds (what the pipeline d
 - ``ours_min_distance``: the library defaults plus the ``min_distance`` channel
   (``track_min_distance=True``, what the sheet filter of ``extract_mesh`` needs);
 - ``ours_sheet``: the settings of ``evaluate/eval_tsdf.py`` (depth slope, 2-voxel behind band,
-  ``min_distance``).
+  ``min_distance``);
+- ``ours_xla`` / ``ours_sheet_xla``: ``ours`` / ``ours_sheet`` with the XLA loop instead of the
+  compiled CPU kernel of the voxel update (``native=False``; every other variant uses the kernel).
 
 The methods run in alternating phases (all frames of one, then all frames of the next, several
 rounds), not frame by frame: their thread pools otherwise stall each other. Per frame: wall time
@@ -48,6 +50,8 @@ VARIANTS = {
     "ours_eval": {"depth_slope": True, "behind_voxels": 2.0},
     "ours_min_distance": {"track_min_distance": True},
     "ours_sheet": {"depth_slope": True, "behind_voxels": 2.0, "track_min_distance": True},
+    "ours_xla": {"native": False},
+    "ours_sheet_xla": {"depth_slope": True, "behind_voxels": 2.0, "track_min_distance": True, "native": False},
 }
 
 

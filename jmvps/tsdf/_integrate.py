@@ -54,6 +54,17 @@ ms (2.15 -> 1.46 of Open3D's VoxelBlockGrid), without ``min_distance`` 32.9 -> 2
 1.29), ``fuse_normals`` 1.75, the defaults 0.79, with ``track_min_distance`` 0.97. Volumes are
 bit-identical except with the depth slope (the tangent plane differs from the first-order depth
 at second order; eval_tsdf: beetle Chamfer 0.0961 -> 0.0963 mm, the other meshes within 1e-4).
+
+Native kernel (``TsdfConfig.native``, the default on CPU): the loop over chunks is replaced by
+one XLA FFI custom call (``native/integrate.cc``, built on first use, ``_native``) that runs the
+same per-voxel arithmetic block by block on the caller thread and XLA's intra-op pool, in place
+(the pool and ``block_surface`` are aliased to its outputs; block activation, allocation and the
+pixel features stay in XLA). Volumes are bit-identical to the XLA loop's for every option
+(tests/tsdf/test_tsdf_native.py). ``bench_tsdf.py`` (bunny, 3 rounds, load 1.0-1.7, wall per
+frame, median): defaults 11.3 -> 6.7 ms (1.26 -> 0.75 of Open3D's VoxelBlockGrid, 8.9 ms),
+the depth slope + 2-voxel behind band + ``min_distance`` 20.1 -> 8.6 ms (2.25 -> 0.96),
+``fuse_normals`` 1.28. Of the defaults' 6.7 ms the kernel takes ~3.3 ms; it is vectorised
+(AVX2 with ``-march=native``) except for the per-voxel pixel gathers.
 """
 
 from __future__ import annotations
@@ -66,6 +77,7 @@ import numpy as np
 from jax import lax
 
 from ..geometry import check_intrinsics, check_rigid, pixel_rays
+from . import _native
 from ._volume import (
     STATUS_ACTIVE_FULL,
     STATUS_BAD_POSE,
@@ -535,17 +547,29 @@ def _integrate_impl(state: TsdfVolume, depth, mask, K, T_world_cam, weight, norm
             return pool, surface, s_1, b_1, gather(pix_1 + zero), chunk(slots, c + 2), b_2, pixels(b_2), corners(c + 3)
         return pool, surface, s_1, b_1, gather(pixels(b_1 + zero.astype(jnp.float32))), chunk(slots, c + 2), corners(c + 2)
 
-    b0, b1 = corners(0), corners(1)
-    if split:
-        # The first chunk's pixel ids are materialised too (see ``_materialize``; 2.4 ms per
-        # frame fused into its 4 gathers).
-        fe0 = gather(_materialize(pixels(b0), (n_active > 0).astype(jnp.int32)))
-        carry = (state.voxels, state.block_surface, chunk(slots, 0), b0, fe0, chunk(slots, 1), b1, pixels(b1),
-                 corners(2))
+    def xla_loop():
+        b0, b1 = corners(0), corners(1)
+        if split:
+            # The first chunk's pixel ids are materialised too (see ``_materialize``; 2.4 ms per
+            # frame fused into its 4 gathers).
+            fe0 = gather(_materialize(pixels(b0), (n_active > 0).astype(jnp.int32)))
+            carry = (state.voxels, state.block_surface, chunk(slots, 0), b0, fe0, chunk(slots, 1), b1, pixels(b1),
+                     corners(2))
+        else:
+            carry = (state.voxels, state.block_surface, chunk(slots, 0), b0, gather(pixels(b0)), chunk(slots, 1), b1)
+        n_chunks = (n_active + CH - 1) // CH
+        return tuple(lax.fori_loop(0, n_chunks, body, carry)[:2])
+
+    if cfg.native and _native.available():
+        def native_update():
+            lo = state.origin + coords[:cfg.active].astype(jnp.float32) * (B * vs)
+            cam_corners = _rotate(lo, R_cw.T) + t_cw
+            return _native_update(state, slots[:cfg.active], cam_corners, off, table, (H, W),
+                                  jnp.stack([fx, fy, skew, cx, cy]), frame_weight, has_weight, n_active)
+
+        pool, surface = lax.platform_dependent(cpu=native_update, default=xla_loop)
     else:
-        carry = (state.voxels, state.block_surface, chunk(slots, 0), b0, gather(pixels(b0)), chunk(slots, 1), b1)
-    n_chunks = (n_active + CH - 1) // CH
-    pool, surface = lax.fori_loop(0, n_chunks, body, carry)[:2]
+        pool, surface = xla_loop()
 
     status = (
         jnp.where(ok, 0, STATUS_BAD_POSE)
@@ -559,6 +583,29 @@ def _integrate_impl(state: TsdfVolume, depth, mask, K, T_world_cam, weight, norm
         num_dropped=state.num_dropped + refused + jnp.maximum(n_touched - cfg.active, 0),
         status=status,
     )
+
+
+def _native_update(state: TsdfVolume, slots, corners, off, table, shape, cam, frame_weight, has_weight, n_active):
+    """The voxel update of ``_integrate_impl``'s loop as one call of the compiled CPU kernel
+    (``native/integrate.cc``, same arithmetic): ``(voxels, block_surface)``, updated in place."""
+    cfg = state.config
+    H, W = shape
+    call = jax.ffi.ffi_call(
+        _native.TARGET,
+        (jax.ShapeDtypeStruct(state.voxels.shape, state.voxels.dtype),
+         jax.ShapeDtypeStruct(state.block_surface.shape, state.block_surface.dtype)),
+        input_output_aliases={0: 0, 1: 1},
+    )
+    weight = jnp.float32(0.0) if frame_weight is None else frame_weight
+    return tuple(call(
+        state.voxels, state.block_surface, slots.astype(jnp.int32), corners.astype(jnp.float32), off,
+        jnp.stack(table, axis=-1), cam.astype(jnp.float32), jnp.stack([state.truncation, weight]).astype(jnp.float32),
+        jnp.reshape(n_active, (1,)).astype(jnp.int32),
+        height=np.int32(H), width=np.int32(W), has_weight=np.int32(has_weight), depth_slope=np.int32(cfg.depth_slope),
+        num_attributes=np.int32(cfg.num_attributes), track_min_distance=np.int32(cfg.track_min_distance),
+        full_ratio=np.float32(cfg.full_weight_voxels / cfg.truncation_voxels), behind_weight=np.float32(cfg.behind_weight),
+        front_weight=np.float32(cfg.front_weight), max_weight=np.float32(cfg.max_weight),
+    ))
 
 
 _integrate_jit = jax.jit(_integrate_impl, donate_argnums=0)

@@ -106,6 +106,11 @@ class TsdfConfig:
             MB). The filter needs the depth slope: without it (``eval_tsdf.py --no-depth-slope``,
             2-voxel behind band, 500k samples) the beetle stays at F 0.954, Chamfer 0.162 mm
             (recall 0.91); 0.166-0.167 mm with ``max_seen_voxels=1.5`` or without the channel.
+        native: on CPU, run the per-voxel update as the compiled kernel of
+            ``jmvps/tsdf/native/integrate.cc`` (an XLA FFI custom call inside the same jitted
+            program, built on first use; see ``jmvps.tsdf._native``) instead of the XLA loop over
+            chunks of blocks. Same arithmetic; where no C++ compiler is found the XLA loop runs
+            (a warning says so). Other platforms always run the XLA loop.
     """
 
     resolution: int = 512
@@ -124,6 +129,7 @@ class TsdfConfig:
     fuse_normals: bool = False
     colour_channels: int = 0
     track_min_distance: bool = False
+    native: bool = True
 
     def __post_init__(self):
         if self.resolution <= 0 or self.block_size <= 0 or self.resolution % self.block_size:

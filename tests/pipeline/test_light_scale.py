@@ -3,15 +3,11 @@
 factor gives that factor back; the residual is a plain per-pixel least-squares fit's; a factor
 outside the grid is refused; wrong intensities bias it (it needs calibrated ones)."""
 
-import functools
-
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from jmvps import normals as N
-from jmvps import sim
 from jmvps.normals._lights import pixel_lights
 from jmvps.pipeline._light_scale import fixed_intensity_residual, light_depth_scale_jit
 
@@ -81,39 +77,8 @@ def test_residual_is_a_plain_least_squares_fit():
 
 
 # ------------------------------------------------------------------ in the pipeline
-@pytest.fixture(scope="module")
-def tiny():
-    import dataclasses as dc
-
-    from jmvps import pipeline
-
-    cfg = dc.replace(sim.SimConfig(), num_stops=2, image_size=(64, 64), fx=62.0, fy=60.0, cx=31.7, cy=32.4)
-    cap, gt = sim.simulate_capture(sim.make_object("sculpture", seed=0), cfg, seed=0, progress=False)
-    config = pipeline.PipelineConfig(tsdf_resolution=64, num_samples=2, drift="none", light_depth_scale="depth")
-    return cap, gt, config, pipeline.load_models(config)
-
-
-def test_both_engines_agree_and_the_first_view_is_metric(tiny):
-    import dataclasses as dc
-
-    from jmvps import pipeline
-
-    cap, gt, config, models = tiny
-    runs = {}
-    for engine in ("step", "stages"):
-        s = pipeline.Session(cap.K, cap.image_size, dc.replace(config, engine=engine), models, led_positions=cap.led_positions)
-        assert s.uses_step == (engine == "step")
-        runs[engine] = [s.process(v, g) for v, g in zip(cap.views, gt.views)]
-    for a, b in zip(runs["step"], runs["stages"]):
-        m = a.depth > 0
-        assert np.array_equal(m, b.depth > 0)
-        # float32 rounding of the two programs (tests/pipeline/test_step.py: depth within 2e-3);
-        # a missing or extra rescale would move it by percent
-        assert np.median(np.abs(a.depth[m] - b.depth[m]) / b.depth[m]) < 2e-3
-    d, g = runs["step"][0].depth, gt.views[0]
-    m = (d > 0) & g.mask
-    # the first view's depth at its absolute scale (the LED cue at 64 px: ~1 %)
-    assert abs(np.median(g.depth[m] / d[m]) - 1.0) < 1.5e-2
+# (both engines with the default light_depth_scale="depth", and the first view's metric depth:
+# tests/pipeline/test_step.py, test_step_matches_session and test_first_view_depth_is_metric)
 
 
 def test_config_checks_light_depth_scale():

@@ -91,6 +91,19 @@ def test_step_matches_session(capture, models, stepped):
     assert int(state.num_fused) == sum(r.fused for r in session.results) == len(outs)
 
 
+def test_first_view_depth_is_metric(capture, stepped):
+    """The first view's refined depth at its absolute scale: the LED ring's inverse-square cue
+    (``light_depth_scale="depth"``, the default) on this 64-px capture is good to ~1 %; the
+    standoff guess it replaces is off by the object's depth extent."""
+    _, gt = capture
+    _, _, outs, _ = stepped
+    assert CONFIG.light_depth_scale == "depth"
+    d, g = np.asarray(outs[0].depth), gt.views[0]
+    m = (d > 0) & g.mask
+    assert m.sum() > 500
+    assert abs(np.median(g.depth[m] / d[m]) - 1.0) < 1.5e-2
+
+
 def test_step_bad_input(capture, stepped):
     cap, _ = capture
     params, _, _, _ = stepped
