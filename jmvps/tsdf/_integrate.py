@@ -205,6 +205,35 @@ def max_crossings(cfg) -> int:
     return int(np.floor(3.0 * cfg.truncation_voxels / cfg.block_size)) + 1
 
 
+def _activate(state: TsdfVolume, d, K, T_world_cam):
+    """``(ids, count, coarse)`` of the frame's touched blocks (``_touched_blocks`` then
+    ``_compact``), with the compiled CPU kernel where ``state.config.native`` and it is available."""
+    cfg = state.config
+
+    def xla():
+        touched, coarse = _touched_blocks(state, d, K, T_world_cam)
+        ids, count = _compact(touched, cfg.active)
+        return ids, count, coarse
+
+    if not (cfg.native and _native.available()):
+        return xla()
+
+    def native():
+        H, W = d.shape
+        S = cfg.touch_stride
+        ray = _rotate(pixel_rays(K, H, W)[::S, ::S], T_world_cam[:3, :3].T)
+        scal = jnp.concatenate([T_world_cam[:3, 3], state.origin, jnp.stack([state.voxel_size * cfg.block_size,
+                                                                              state.truncation])]).astype(jnp.float32)
+        call = jax.ffi.ffi_call(_native.TARGET_ACTIVATE, (jax.ShapeDtypeStruct((cfg.active,), jnp.int32),
+                                                          jax.ShapeDtypeStruct((1,), jnp.int32),
+                                                          jax.ShapeDtypeStruct((1,), jnp.bool_)))
+        ids, count, coarse = call(d[::S, ::S], jnp.moveaxis(ray, -1, 0), scal, grid=np.int32(cfg.grid_blocks),
+                                  max_crossings=np.int32(max_crossings(cfg)))
+        return ids, count[0], coarse[0]
+
+    return lax.platform_dependent(cpu=native, default=xla)
+
+
 def _touched_blocks(state: TsdfVolume, d, K, T_world_cam):
     """``(G**3,)`` bool flags of the blocks ``_band_candidates`` lists, and its ``coarse`` flag."""
     near, far, needs, coarse = _band_candidates(state, d, K, T_world_cam)
@@ -270,9 +299,7 @@ def active_blocks(state: TsdfVolume, depth, mask, K, T_world_cam):
     K = jnp.asarray(K, jnp.float32)
     T_world_cam = jnp.asarray(T_world_cam, jnp.float32)
     valid, d, _ = _valid_pixels(depth, jnp.asarray(mask, bool), jnp.ones_like(depth), pose_is_rigid(T_world_cam))
-    touched, coarse = _touched_blocks(state, d, K, T_world_cam)
-    ids, count = _compact(touched, state.config.active)
-    return ids, count, coarse
+    return _activate(state, d, K, T_world_cam)
 
 
 def _allocate(state: TsdfVolume, ids):
@@ -441,8 +468,7 @@ def _integrate_impl(state: TsdfVolume, depth, mask, K, T_world_cam, weight, norm
     T_safe = jnp.where(ok, T_world_cam, jnp.eye(4, dtype=jnp.float32))
     valid, d, w_img = _valid_pixels(depth, mask, jnp.broadcast_to(weight, depth.shape), ok)
 
-    touched, coarse = _touched_blocks(state, d, K, T_safe)
-    ids, n_touched = _compact(touched, cfg.active)
+    ids, n_touched, coarse = _activate(state, d, K, T_safe)
     state, slots, coords, refused = _allocate(state, ids)
     n_active = jnp.minimum(n_touched, cfg.active)
 

@@ -54,7 +54,7 @@ OPTIONS = [
     {},
     {"depth_slope": True, "behind_voxels": 1.5, "front_weight": 0.5, "track_min_distance": True, "min_cos": 0.2},
     {"fuse_normals": True, "colour_channels": 3},
-    {"block_size": 4, "truncation_voxels": 3.0, "max_weight": 3.0, "chunk_blocks": 16},
+    {"block_size": 4, "truncation_voxels": 3.0, "max_weight": 3.0, "chunk_blocks": 16, "touch_stride": 2},
 ]
 
 
@@ -84,6 +84,30 @@ def test_native_kernel_equals_the_xla_loop(options, per_pixel_weight):
     np.testing.assert_array_equal(a.block_surface, b.block_surface)
     assert np.any(a.voxels[:n, 1] > 0)  # something was fused
     np.testing.assert_array_equal(a.voxels, b.voxels)  # bit for bit, also the untouched slots
+
+
+@pytest.mark.parametrize("block_size, truncation, fx", [(8, 4.0, 61.0), (4, 3.0, 61.0), (8, 4.0, 14.0), (4, 2.0, 9.0)])
+def test_native_block_activation_equals_the_xla_one(block_size, truncation, fx):
+    """The touched blocks (ids in order, count, the coarse flag) of the compiled activation
+    against ``_touched_blocks`` + ``_compact``; wide-angle cameras (fx 14 / 9 px over 58 px) make
+    rays so oblique that some truncation segments cross more blocks than followed (coarse)."""
+    _require_native()
+    coarse_seen = False
+    for depth, mask, K, T, *_ in _frames(n=3):
+        K = K.copy()
+        K[0, 0], K[1, 1] = fx, 0.9 * fx
+        got = []
+        for native in (False, True):
+            cfg = tsdf.TsdfConfig(resolution=64, block_size=block_size, truncation_voxels=truncation, native=native)
+            st = tsdf.init(BOUNDS, config=cfg)
+            got.append([np.asarray(x) for x in tsdf.active_blocks(st, depth, mask, K, T)])
+        (ids_a, n_a, c_a), (ids_b, n_b, c_b) = got
+        assert int(n_a) > 20
+        np.testing.assert_array_equal(ids_a, ids_b)
+        assert int(n_a) == int(n_b) and bool(c_a) == bool(c_b)
+        coarse_seen |= bool(c_a)
+    if fx < 10:
+        assert coarse_seen  # the case is exercised
 
 
 def test_native_kernel_inside_an_outer_jit_and_in_place():

@@ -23,6 +23,7 @@
 #include <condition_variable>
 #include <cstdint>
 #include <memory>
+#include <climits>
 #include <mutex>
 #include <vector>
 
@@ -261,6 +262,88 @@ ffi::Error Integrate(ffi::ThreadPool pool_threads, ffi::Buffer<ffi::F32> pool_in
   return ffi::Error::Success();
 }
 
+// ---------------------------------------------------------------------------- block activation
+// The blocks crossed by every pixel's truncation segment, as `_band_candidates` /
+// `_touched_blocks` / `_compact` compute them in jmvps/tsdf/_integrate.py (same float
+// arithmetic): the blocks of the segment's two ends and of the points just past each of its
+// block-boundary crossings, at most `max_crossings` per axis. Output: the touched block ids in
+// increasing order (the first `A`, padded with -1), their number, and whether some segment
+// crosses more block boundaries along an axis than followed.
+
+inline int32_t block_id(const float b[3], bool ok, int32_t G) {
+  bool inside = ok;
+  for (int k = 0; k < 3; ++k) inside = inside && (b[k] >= 0.0f) && (b[k] <= static_cast<float>(G - 1));
+  if (!inside) return -1;
+  int32_t bi[3];
+  for (int k = 0; k < 3; ++k) bi[k] = static_cast<int32_t>(std::min(std::max(b[k], 0.0f), static_cast<float>(G - 1)));
+  return (bi[0] * G + bi[1]) * G + bi[2];
+}
+
+ffi::Error Activate(ffi::Buffer<ffi::F32> depth, ffi::Buffer<ffi::F32> rays, ffi::Buffer<ffi::F32> scal,
+                    int32_t grid, int32_t max_crossings, ffi::ResultBuffer<ffi::S32> ids_out,
+                    ffi::ResultBuffer<ffi::S32> count_out, ffi::ResultBuffer<ffi::PRED> coarse_out) {
+  // depth (h, w) of the touching pixels (0 = none); rays (3, h, w) world direction per unit depth;
+  // scal: t (3), origin (3), block size in metres, mu
+  const int64_t n = depth.element_count();
+  if (rays.element_count() != 3 * n) return ffi::Error::InvalidArgument("rays must be (3, h, w) like depth");
+  const float* d = depth.typed_data();
+  const float* ray = rays.typed_data();
+  const float* c = scal.typed_data();
+  const float t[3] = {c[0], c[1], c[2]}, origin[3] = {c[3], c[4], c[5]};
+  const float block_m = c[6], mu = c[7];
+  const int32_t G = grid, J = max_crossings;
+  const int64_t total = static_cast<int64_t>(G) * G * G;
+  std::vector<uint8_t> touched(total, 0);
+  bool coarse = false;
+  for (int64_t i = 0; i < n; ++i) {
+    const float di = d[i];
+    const bool has = di > 0.0f;
+    if (!has) continue;
+    const float z0 = std::max(di - mu, 0.0f), z1 = di + mu;
+    float q0[3], q1[3], b0[3], b1[3], dq[3], gap[3];
+    for (int k = 0; k < 3; ++k) {
+      const float r = ray[k * n + i];
+      q0[k] = (t[k] + z0 * r - origin[k]) / block_m;
+      q1[k] = (t[k] + z1 * r - origin[k]) / block_m;
+      b0[k] = std::floor(q0[k]);
+      b1[k] = std::floor(q1[k]);
+      dq[k] = q1[k] - q0[k];
+      gap[k] = std::fabs(b1[k] - b0[k]);
+      coarse = coarse || gap[k] > static_cast<float>(J);
+    }
+    int32_t id = block_id(b0, true, G);
+    if (id >= 0) touched[id] = 1;
+    id = block_id(b1, true, G);
+    if (id >= 0) touched[id] = 1;
+    for (int32_t j = 1; j <= J; ++j) {
+      for (int k = 0; k < 3; ++k) {
+        if (!(gap[k] >= static_cast<float>(j))) continue;
+        const float plane = std::min(b0[k], b1[k]) + static_cast<float>(j);
+        float sk = (plane - q0[k]) / dq[k];
+        sk = std::min(std::max(sk + 1e-4f, 0.0f), 1.0f);
+        float b[3];
+        for (int m = 0; m < 3; ++m)
+          b[m] = m == k ? (dq[k] > 0.0f ? plane : plane - 1.0f) : std::floor(q0[m] + sk * dq[m]);
+        id = block_id(b, true, G);
+        if (id >= 0) touched[id] = 1;
+      }
+    }
+  }
+  const int64_t A = ids_out->element_count();
+  int32_t* ids = ids_out->typed_data();
+  int64_t count = 0;
+  for (int64_t b = 0; b < total; ++b) {
+    if (touched[b]) {
+      if (count < A) ids[count] = static_cast<int32_t>(b);
+      ++count;
+    }
+  }
+  for (int64_t k = count; k < A; ++k) ids[k] = -1;
+  count_out->typed_data()[0] = static_cast<int32_t>(std::min<int64_t>(count, INT32_MAX));
+  coarse_out->typed_data()[0] = coarse;
+  return ffi::Error::Success();
+}
+
 }  // namespace
 
 // Nanoseconds spent in the kernel since the library was loaded (a diagnostic for benchmarks).
@@ -289,4 +372,15 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JmvpsTsdfIntegrate, Integrate,
                                   .Attr<float>("front_weight")
                                   .Attr<float>("max_weight")
                                   .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::PRED>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JmvpsTsdfActivate, Activate,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Attr<int32_t>("grid")
+                                  .Attr<int32_t>("max_crossings")
+                                  .Ret<ffi::Buffer<ffi::S32>>()
+                                  .Ret<ffi::Buffer<ffi::S32>>()
                                   .Ret<ffi::Buffer<ffi::PRED>>());
