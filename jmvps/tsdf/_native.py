@@ -24,10 +24,11 @@ import threading
 import warnings
 from typing import Optional
 
-__all__ = ["available", "unavailable_reason", "library_path", "TARGET", "TARGET_ACTIVATE"]
+__all__ = ["available", "unavailable_reason", "library_path", "TARGET", "TARGET_ACTIVATE", "TARGET_CAST"]
 
 TARGET = "jmvps_tsdf_integrate"
 TARGET_ACTIVATE = "jmvps_tsdf_activate"
+TARGET_CAST = "jmvps_tsdf_cast"
 _SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "native", "integrate.cc")
 # -march=native: the kernel is built where it runs (the host's CPU features are part of the cache
 # key); -fno-trapping-math lets GCC vectorise the selects of the update (5.5 -> 3.3 ms per frame).
@@ -114,6 +115,7 @@ def _load() -> dict:
             lib = ctypes.cdll.LoadLibrary(path)
             jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(lib.JmvpsTsdfIntegrate), platform="cpu")
             jax.ffi.register_ffi_target(TARGET_ACTIVATE, jax.ffi.pycapsule(lib.JmvpsTsdfActivate), platform="cpu")
+            jax.ffi.register_ffi_target(TARGET_CAST, jax.ffi.pycapsule(lib.JmvpsTsdfCast), platform="cpu")
             _state.update(ok=True, reason="", path=path, lib=lib)
         except Exception as e:  # noqa: BLE001  (any build / load failure means: use the XLA loop)
             _state.update(ok=False, reason=f"{type(e).__name__}: {e}", path=None)

@@ -33,6 +33,14 @@ CPU per render (median; 42 ms with the view's object mask as ``mask``). Inside `
 (default capture, view 5, old and new step in one process, load 6.5-9): 358 -> 65 ms traced,
 step 1.92 -> 1.64 s CPU median. The block splat of (1) loops over the allocated pool slots only.
 An optional ``mask`` casts only the pixels a caller uses.
+
+Native kernel (``TsdfConfig.native``, the default on CPU): the march (2) and the refinement (3)
+run per ray in the compiled kernel of ``native/integrate.cc`` (an XLA FFI custom call, see
+``jmvps.tsdf._native``) with the same float arithmetic in the same order; the splat (1) stays in
+XLA. The XLA version runs elsewhere and is the reference: the same hits, depths identical on
+99.6-99.8 % of them and within 2e-6 relative otherwise (XLA's fused sums round differently in
+the last bits), normals within 3e-4 (tests/tsdf/test_tsdf_native.py). Same 6-view volume as
+above, 4 later poses: 49.6 -> 15.2 ms per render.
 """
 
 from __future__ import annotations
@@ -45,6 +53,7 @@ import numpy as np
 from jax import lax
 
 from ..geometry import pixel_rays
+from . import _native
 from ._volume import TsdfVolume
 
 __all__ = ["render", "sample_tsdf"]
@@ -309,145 +318,163 @@ def render(state: TsdfVolume, K, T_world_cam, shape, *, max_steps: int | None = 
         alive = alive & jnp.asarray(mask, bool).reshape(-1)
     q0 = tuple((o[a] - lo[a]) / block_m for a in range(3))  # the camera centre in block units
 
-    def step(ray, c):
-        """One march step of a batch of rays (two lookups: the block code, the voxel's TSDF).
+    def xla_cast():
+        def step(ray, c):
+            """One march step of a batch of rays (two lookups: the block code, the voxel's TSDF).
 
-        The march reads no weights: an unobserved voxel holds exactly +1, as truncated free
-        space does, so a ``+`` to ``-`` change may start from an unobserved voxel; the
-        refinement below checks that all voxels around the crossing are observed.
-        Per axis, elementwise (no ``(m, 3)`` arrays: XLA:CPU is slow on reductions over them)."""
-        dq, nrm, ze = ray[:3], ray[3], ray[4]
-        z, z_prev, v_prev, ok_prev, done, hit = c
-        q = [q0[a] + z * dq[a] for a in range(3)]  # position in block units
-        b = [jnp.floor(qa) for qa in q]
-        inside = functools.reduce(jnp.logical_and, [(ba >= 0) & (ba < G) for ba in b])
-        bi = [jnp.clip(ba, 0, G - 1).astype(jnp.int32) for ba in b]
-        cb = jnp.where(inside, code[(bi[0] * G + bi[1]) * G + bi[2]], -2)
-        alloc = cb >= 0
-        l = [jnp.clip(jnp.floor((qa - ba) * B), 0, B - 1).astype(jnp.int32) for qa, ba in zip(q, b)]
-        v = flat[jnp.maximum(cb, 0) * (F * V) + (l[0] * B + l[1]) * B + l[2]]
-        active = ~done
-        crossing = active & alloc & ok_prev & (v_prev > 0) & (v < 0)
-        # exit of the skipped block (or super-cell) the ray is in
-        size = jnp.where(cb == -1, 1.0, float(S))
-        jump = None
-        for a in range(3):
-            cell = jnp.floor(q[a] / size) * size
-            moving = jnp.abs(dq[a]) > 1e-12
-            t_exit = jnp.where(dq[a] > 0, cell + size - q[a], cell - q[a]) / jnp.where(moving, dq[a], 1e-12)
-            t_exit = jnp.where(moving, t_exit, jnp.inf)
-            jump = t_exit if jump is None else jnp.minimum(jump, t_exit)
-        jump = jump + 0.05 * vs / nrm
-        trace = jnp.clip(jnp.abs(v) * mu, 0.5 * vs, jnp.where(v > 0.99, 0.8, 0.5) * mu) / nrm
-        # In the band, aim half a voxel past the zero of the secant through the last two
-        # samples (never further than a sphere-tracing step in free space): the next sample
-        # then usually lies behind the surface and closes the bracket.
-        secant = ok_prev & alloc & (v > 0) & (v < v_prev) & (v_prev < 0.99)
-        aim = (z - z_prev) * v / jnp.where(secant, v_prev - v, 1.0) + 0.5 * vs / nrm
-        trace = jnp.where(secant, jnp.clip(aim, 0.5 * vs / nrm, 0.8 * mu / nrm), trace)
-        move = active & ~crossing
-        z_new = jnp.where(move, z + jnp.where(alloc, trace, jump), z)
-        keep = ~move
-        return (
-            z_new,
-            jnp.where(keep, z_prev, z),
-            jnp.where(keep, v_prev, v),
-            jnp.where(keep, ok_prev, alloc),
-            done | crossing | (z_new > ze),
-            hit | crossing,
-        )
+            The march reads no weights: an unobserved voxel holds exactly +1, as truncated free
+            space does, so a ``+`` to ``-`` change may start from an unobserved voxel; the
+            refinement below checks that all voxels around the crossing are observed.
+            Per axis, elementwise (no ``(m, 3)`` arrays: XLA:CPU is slow on reductions over them)."""
+            dq, nrm, ze = ray[:3], ray[3], ray[4]
+            z, z_prev, v_prev, ok_prev, done, hit = c
+            q = [q0[a] + z * dq[a] for a in range(3)]  # position in block units
+            b = [jnp.floor(qa) for qa in q]
+            inside = functools.reduce(jnp.logical_and, [(ba >= 0) & (ba < G) for ba in b])
+            bi = [jnp.clip(ba, 0, G - 1).astype(jnp.int32) for ba in b]
+            cb = jnp.where(inside, code[(bi[0] * G + bi[1]) * G + bi[2]], -2)
+            alloc = cb >= 0
+            l = [jnp.clip(jnp.floor((qa - ba) * B), 0, B - 1).astype(jnp.int32) for qa, ba in zip(q, b)]
+            v = flat[jnp.maximum(cb, 0) * (F * V) + (l[0] * B + l[1]) * B + l[2]]
+            active = ~done
+            crossing = active & alloc & ok_prev & (v_prev > 0) & (v < 0)
+            # exit of the skipped block (or super-cell) the ray is in
+            size = jnp.where(cb == -1, 1.0, float(S))
+            jump = None
+            for a in range(3):
+                cell = jnp.floor(q[a] / size) * size
+                moving = jnp.abs(dq[a]) > 1e-12
+                t_exit = jnp.where(dq[a] > 0, cell + size - q[a], cell - q[a]) / jnp.where(moving, dq[a], 1e-12)
+                t_exit = jnp.where(moving, t_exit, jnp.inf)
+                jump = t_exit if jump is None else jnp.minimum(jump, t_exit)
+            jump = jump + 0.05 * vs / nrm
+            trace = jnp.clip(jnp.abs(v) * mu, 0.5 * vs, jnp.where(v > 0.99, 0.8, 0.5) * mu) / nrm
+            # In the band, aim half a voxel past the zero of the secant through the last two
+            # samples (never further than a sphere-tracing step in free space): the next sample
+            # then usually lies behind the surface and closes the bracket.
+            secant = ok_prev & alloc & (v > 0) & (v < v_prev) & (v_prev < 0.99)
+            aim = (z - z_prev) * v / jnp.where(secant, v_prev - v, 1.0) + 0.5 * vs / nrm
+            trace = jnp.where(secant, jnp.clip(aim, 0.5 * vs / nrm, 0.8 * mu / nrm), trace)
+            move = active & ~crossing
+            z_new = jnp.where(move, z + jnp.where(alloc, trace, jump), z)
+            keep = ~move
+            return (
+                z_new,
+                jnp.where(keep, z_prev, z),
+                jnp.where(keep, v_prev, v),
+                jnp.where(keep, ok_prev, alloc),
+                done | crossing | (z_new > ze),
+                hit | crossing,
+            )
 
-    def march(steps):
-        def run(args):
-            ray, c = args
+        def march(steps):
+            def run(args):
+                ray, c = args
 
-            def cond(kc):
-                return (kc[0] < steps) & jnp.any(~kc[1][4])
+                def cond(kc):
+                    return (kc[0] < steps) & jnp.any(~kc[1][4])
 
-            def body(kc):
-                return kc[0] + 1, step(ray, kc[1])
+                def body(kc):
+                    return kc[0] + 1, step(ray, kc[1])
 
-            return ray, lax.while_loop(cond, body, (jnp.int32(0), c))[1]
-        return run
+                return ray, lax.while_loop(cond, body, (jnp.int32(0), c))[1]
+            return run
 
-    zeros = jnp.zeros(n, jnp.float32)
-    carry = (z_start, z_start, zeros, jnp.zeros(n, bool), ~alive, jnp.zeros(n, bool))
-    rays = tuple(d / block_m for d in dirs) + (norm, z_end)
-    # Phases of growing length, each over the rays still marching, gathered into chunks of
-    # n / 16 rays: most rays hit within the first few steps, a few graze on. One march program
-    # serves every phase (a loop over the phases' lengths): buffers of a few sizes per phase
-    # (lax.switch) gave the same numbers with 27 copies of the march step, a third of
-    # jmvps.step's compile time.
-    march_chunk = -(-n // 16)
-    lengths, done_steps = [], 0
-    for length in (16, 16, 32, 64, 128, 256, 512):
-        length = min(length, max_steps - done_steps)
-        if length <= 0:
-            break
-        lengths.append(length)
-        done_steps += length
-    lengths = jnp.asarray(lengths, jnp.int32)
+        zeros = jnp.zeros(n, jnp.float32)
+        carry = (z_start, z_start, zeros, jnp.zeros(n, bool), ~alive, jnp.zeros(n, bool))
+        rays = tuple(d / block_m for d in dirs) + (norm, z_end)
+        # Phases of growing length, each over the rays still marching, gathered into chunks of
+        # n / 16 rays: most rays hit within the first few steps, a few graze on. One march program
+        # serves every phase (a loop over the phases' lengths): buffers of a few sizes per phase
+        # (lax.switch) gave the same numbers with 27 copies of the march step, a third of
+        # jmvps.step's compile time.
+        march_chunk = -(-n // 16)
+        lengths, done_steps = [], 0
+        for length in (16, 16, 32, 64, 128, 256, 512):
+            length = min(length, max_steps - done_steps)
+            if length <= 0:
+                break
+            lengths.append(length)
+            done_steps += length
+        lengths = jnp.asarray(lengths, jnp.int32)
 
-    def phase(i, rc):
-        return _on_chunks(~rc[1][4], march_chunk, march(lengths[i]), rc, rc)
+        def phase(i, rc):
+            return _on_chunks(~rc[1][4], march_chunk, march(lengths[i]), rc, rc)
 
-    rays, carry = lax.fori_loop(0, lengths.shape[0], phase, (rays, carry))
-    z_hi, z_lo, _, _, _, hit = carry
+        rays, carry = lax.fori_loop(0, lengths.shape[0], phase, (rays, carry))
+        z_hi, z_lo, _, _, _, hit = carry
 
-    def refine(args):
-        """Safeguarded Newton on the trilinear TSDF inside the nearest-voxel bracket.
+        def refine(args):
+            """Safeguarded Newton on the trilinear TSDF inside the nearest-voxel bracket.
 
-        Evaluations at several points per ray go through one ``_trilinear`` call on the points
-        concatenated (and the Newton steps through a loop): each call is written out per corner,
-        and one copy instead of twelve keeps the compile time down."""
-        d, nrm, zs, z_lo, z_hi, h = args[:3], args[3], args[4], args[5], args[6], args[7]
-        m = nrm.shape[0]
+            Evaluations at several points per ray go through one ``_trilinear`` call on the points
+            concatenated (and the Newton steps through a loop): each call is written out per corner,
+            and one copy instead of twelve keeps the compile time down."""
+            d, nrm, zs, z_lo, z_hi, h = args[:3], args[3], args[4], args[5], args[6], args[7]
+            m = nrm.shape[0]
 
-        def at(z, axis=None, offset=0.0):
-            return tuple(o[a] + z * d[a] + (offset if a == axis else 0.0) for a in range(3))
+            def at(z, axis=None, offset=0.0):
+                return tuple(o[a] + z * d[a] + (offset if a == axis else 0.0) for a in range(3))
 
-        def at_many(points):  # k point triples of (m,) -> one triple of (k m,)
-            return tuple(jnp.concatenate([p[a] for p in points]) for a in range(3))
+            def at_many(points):  # k point triples of (m,) -> one triple of (k m,)
+                return tuple(jnp.concatenate([p[a] for p in points]) for a in range(3))
 
-        # The bracket comes from nearest-voxel samples: where the trilinear TSDF does not have
-        # the right sign at an end yet, move that end out by two voxels.
-        z_lo = jnp.maximum(z_lo, zs)
-        widen = 2.0 * vs / nrm
-        z_lo2, z_hi2 = z_lo - widen, z_hi + widen
-        vals, _, oks = _trilinear(state, at_many([at(z_lo), at(z_hi), at(z_lo2), at(z_hi2)]), False)
-        (v_lo, v_hi, v2, v3), (ok_lo, ok_hi, ok2, ok3) = vals.reshape(4, m), oks.reshape(4, m)
-        grow_lo = ~(ok_lo & (v_lo > 0))
-        grow_hi = ~(ok_hi & (v_hi < 0))
-        z_lo = jnp.where(grow_lo, z_lo2, z_lo)
-        z_hi = jnp.where(grow_hi, z_hi2, z_hi)
-        v_lo, ok_lo = jnp.where(grow_lo, v2, v_lo), jnp.where(grow_lo, ok2, ok_lo)
-        v_hi, ok_hi = jnp.where(grow_hi, v3, v_hi), jnp.where(grow_hi, ok3, ok_hi)
-        h = h & ok_lo & ok_hi & (v_lo > 0) & (v_hi < 0)
+            # The bracket comes from nearest-voxel samples: where the trilinear TSDF does not have
+            # the right sign at an end yet, move that end out by two voxels.
+            z_lo = jnp.maximum(z_lo, zs)
+            widen = 2.0 * vs / nrm
+            z_lo2, z_hi2 = z_lo - widen, z_hi + widen
+            vals, _, oks = _trilinear(state, at_many([at(z_lo), at(z_hi), at(z_lo2), at(z_hi2)]), False)
+            (v_lo, v_hi, v2, v3), (ok_lo, ok_hi, ok2, ok3) = vals.reshape(4, m), oks.reshape(4, m)
+            grow_lo = ~(ok_lo & (v_lo > 0))
+            grow_hi = ~(ok_hi & (v_hi < 0))
+            z_lo = jnp.where(grow_lo, z_lo2, z_lo)
+            z_hi = jnp.where(grow_hi, z_hi2, z_hi)
+            v_lo, ok_lo = jnp.where(grow_lo, v2, v_lo), jnp.where(grow_lo, ok2, ok_lo)
+            v_hi, ok_hi = jnp.where(grow_hi, v3, v_hi), jnp.where(grow_hi, ok3, ok_hi)
+            h = h & ok_lo & ok_hi & (v_lo > 0) & (v_hi < 0)
 
-        def secant(zl, vl, zh, vh):
-            return jnp.clip(zl + (zh - zl) * vl / jnp.where(vl - vh > 1e-12, vl - vh, 1.0), zl, zh)
+            def secant(zl, vl, zh, vh):
+                return jnp.clip(zl + (zh - zl) * vl / jnp.where(vl - vh > 1e-12, vl - vh, 1.0), zl, zh)
 
-        def newton_step(_, c):
-            z, z_lo, v_lo, z_hi, v_hi = c
-            val, grad, _ = _trilinear(state, at(z), True, False)
-            pos = val > 0
-            z_lo, v_lo = jnp.where(pos, z, z_lo), jnp.where(pos, val, v_lo)
-            z_hi, v_hi = jnp.where(pos, z_hi, z), jnp.where(pos, v_hi, val)
-            slope = _dot3(grad, d)  # d tsdf / d depth
-            newton = z - val / jnp.where(slope < 0, slope, -1.0)
-            inside = (slope < 0) & (newton > z_lo) & (newton < z_hi)
-            return jnp.where(inside, newton, secant(z_lo, v_lo, z_hi, v_hi)), z_lo, v_lo, z_hi, v_hi
+            def newton_step(_, c):
+                z, z_lo, v_lo, z_hi, v_hi = c
+                val, grad, _ = _trilinear(state, at(z), True, False)
+                pos = val > 0
+                z_lo, v_lo = jnp.where(pos, z, z_lo), jnp.where(pos, val, v_lo)
+                z_hi, v_hi = jnp.where(pos, z_hi, z), jnp.where(pos, v_hi, val)
+                slope = _dot3(grad, d)  # d tsdf / d depth
+                newton = z - val / jnp.where(slope < 0, slope, -1.0)
+                inside = (slope < 0) & (newton > z_lo) & (newton < z_hi)
+                return jnp.where(inside, newton, secant(z_lo, v_lo, z_hi, v_hi)), z_lo, v_lo, z_hi, v_hi
 
-        z = secant(z_lo, v_lo, z_hi, v_hi)
-        z = lax.fori_loop(0, refine_steps, newton_step, (z, z_lo, v_lo, z_hi, v_hi))[0]
-        # central differences over +-1 voxel
-        around = [at(z, a, sign * vs) for a in range(3) for sign in (1.0, -1.0)]
-        vals = _trilinear(state, at_many(around), False, False)[0].reshape(6, m)
-        grad = tuple(vals[2 * a] - vals[2 * a + 1] for a in range(3))
-        return (h, z) + grad
+            z = secant(z_lo, v_lo, z_hi, v_hi)
+            z = lax.fori_loop(0, refine_steps, newton_step, (z, z_lo, v_lo, z_hi, v_hi))[0]
+            # central differences over +-1 voxel
+            around = [at(z, a, sign * vs) for a in range(3) for sign in (1.0, -1.0)]
+            vals = _trilinear(state, at_many(around), False, False)[0].reshape(6, m)
+            grad = tuple(vals[2 * a] - vals[2 * a + 1] for a in range(3))
+            return (h, z) + grad
 
-    out = (jnp.zeros(n, bool), zeros, zeros, zeros, zeros)
-    hit, z_hit, gx, gy, gz = _on_chunks(hit, -(-n // 16), refine, dirs + (norm, z_start, z_lo, z_hi, hit), out)
+        out = (jnp.zeros(n, bool), zeros, zeros, zeros, zeros)
+        return tuple(_on_chunks(hit, -(-n // 16), refine, dirs + (norm, z_start, z_lo, z_hi, hit), out))
+
+    def native_cast():
+        call = jax.ffi.ffi_call(_native.TARGET_CAST, (jax.ShapeDtypeStruct((n,), jnp.bool_),
+                                                      jax.ShapeDtypeStruct((n,), jnp.float32),
+                                                      jax.ShapeDtypeStruct((3, n), jnp.float32)))
+        scal = jnp.stack(list(q0) + [o[0], o[1], o[2], lo[0], lo[1], lo[2], vs, mu]).astype(jnp.float32)
+        hit, z, g = call(state.voxels, state.block_index, code.astype(jnp.int32), jnp.stack([d / block_m for d in dirs]),
+                         jnp.stack(dirs), norm, z_start, z_end, alive, scal, block_size=np.int32(B), grid=np.int32(G),
+                         resolution=np.int32(cfg.resolution), super_cell=np.int32(S),
+                         max_steps=np.int32(min(max_steps, 16 + 16 + 32 + 64 + 128 + 256 + 512)),  # the phases' total
+                         refine_steps=np.int32(refine_steps))
+        return hit, z, g[0], g[1], g[2]
+
+    if cfg.native and _native.available():
+        hit, z_hit, gx, gy, gz = lax.platform_dependent(cpu=native_cast, default=xla_cast)
+    else:
+        hit, z_hit, gx, gy, gz = xla_cast()
     # world -> camera: R^T g, per axis
     n_cam = [gx * R[0, a] + gy * R[1, a] + gz * R[2, a] for a in range(3)]
     n_len = jnp.sqrt(_dot3(n_cam, n_cam))

@@ -167,3 +167,28 @@ def test_failed_build_falls_back_with_a_warning(tmp_path):
     assert lines[0] == "False 1", run.stdout
     assert "failed" in lines[1] and "false" in lines[1], lines[1]
     assert lines[2] == "True"
+
+
+@pytest.mark.parametrize("options", [{"fuse_normals": True}, {"block_size": 4, "truncation_voxels": 3.0}],
+                         ids=["pipeline-volume", "small-blocks"])
+def test_native_ray_cast_equals_the_xla_one(options):
+    """``render`` with the compiled march + refinement against the XLA one, from poses between
+    the fused ones: the same hits; depth and normals equal up to the float rounding of XLA's
+    fused sums (which differ from the written-out order in the last bits), not a step off."""
+    _require_native()
+    frames = _frames(n=6)
+    got = []
+    for native in (False, True):
+        st = _fuse(native, options, False, frames[::2])
+        st = jax.tree_util.tree_map(jnp.asarray, st)
+        K = frames[0][2]
+        got.append([[np.asarray(x) for x in tsdf.render(st, K, T, (44, 58))] for _, _, _, T, *_ in frames[1::2]])
+    text = jax.jit(lambda s, T: tsdf.render(s, frames[0][2], T, (44, 58))).lower(st, frames[1][3]).as_text()
+    assert _native.TARGET_CAST in text
+    for (da, na), (db, nb) in zip(*got):
+        hit = da > 0
+        assert hit.sum() > 300
+        np.testing.assert_array_equal(hit, db > 0)
+        assert np.mean(da[hit] == db[hit]) > 0.95
+        np.testing.assert_allclose(db[hit], da[hit], rtol=1e-5)  # a march step is ~1e-2 relative here
+        np.testing.assert_allclose(nb[hit], na[hit], atol=1e-3)

@@ -344,6 +344,256 @@ ffi::Error Activate(ffi::Buffer<ffi::F32> depth, ffi::Buffer<ffi::F32> rays, ffi
   return ffi::Error::Success();
 }
 
+// ---------------------------------------------------------------------------- ray casting
+// The march and the crossing refinement of jmvps/tsdf/_render.py (`step`, `refine`, `_trilinear`)
+// per ray, with the same float arithmetic in the same order: the XLA version batches the rays
+// into phases of growing length, but each ray's steps depend on that ray alone.
+
+struct Volume {
+  const float* flat;          // voxels (C, F, V)
+  const int32_t* block_index;  // (G^3,) pool slot or -1
+  const int32_t* code;        // (G^3,) slot of a surface block, -1 other block of an occupied super-cell, -2
+  int32_t B, G, R, F, V, S;
+  float origin[3], vs, mu;
+};
+
+// Trilinear TSDF at p (with its gradient when grad != nullptr, all 8 voxels observed in *valid).
+inline float trilinear(const Volume& vol, const float p[3], float* grad, bool* valid) {
+  float fw[3][2];
+  bool in[3][2];
+  int32_t bb[3][2], ll[3][2];
+  for (int a = 0; a < 3; ++a) {
+    const float q = (p[a] - vol.origin[a]) / vol.vs - 0.5f;
+    const float base = std::floor(q);
+    const float f = q - base;
+    fw[a][0] = 1.0f - f;
+    fw[a][1] = f;
+    const int32_t g = static_cast<int32_t>(base);
+    for (int c = 0; c < 2; ++c) {
+      const int32_t gg = g + c;
+      in[a][c] = (gg >= 0) && (gg < vol.R);
+      const int32_t gc = std::min(std::max(gg, 0), vol.R - 1);
+      bb[a][c] = gc / vol.B;
+      ll[a][c] = gc - bb[a][c] * vol.B;
+    }
+  }
+  float terms[8], gr[3][8];
+  bool ok_all = true;
+  const int64_t FV = static_cast<int64_t>(vol.F) * vol.V;
+  for (int i = 0; i < 2; ++i)
+    for (int j = 0; j < 2; ++j)
+      for (int k = 0; k < 2; ++k) {
+        const int t = i * 4 + j * 2 + k;
+        const int32_t slot = vol.block_index[(bb[0][i] * vol.G + bb[1][j]) * vol.G + bb[2][k]];
+        const bool ok = in[0][i] && in[1][j] && in[2][k] && slot >= 0;
+        const int64_t at = static_cast<int64_t>(ok ? slot : 0) * FV + (ll[0][i] * vol.B + ll[1][j]) * vol.B + ll[2][k];
+        const float val = vol.flat[at];
+        terms[t] = fw[0][i] * fw[1][j] * fw[2][k] * val;
+        if (valid) ok_all = ok_all && ok && (vol.flat[at + vol.V] > 0.0f);
+        if (grad) {
+          const float t0 = fw[1][j] * fw[2][k] * val, t1 = fw[0][i] * fw[2][k] * val, t2 = fw[0][i] * fw[1][j] * val;
+          gr[0][t] = i ? t0 : -t0;
+          gr[1][t] = j ? t1 : -t1;
+          gr[2][t] = k ? t2 : -t2;
+        }
+      }
+  auto sum8 = [](const float* x) { return ((x[0] + x[4]) + (x[2] + x[6])) + ((x[1] + x[5]) + (x[3] + x[7])); };
+  if (grad)
+    for (int a = 0; a < 3; ++a) grad[a] = sum8(gr[a]) / vol.vs;
+  if (valid) *valid = ok_all;
+  return sum8(terms);
+}
+
+struct Ray {
+  float dq[3], d[3], nrm, zs, ze;
+};
+
+// March: returns hit; z_hi (the first sample behind the surface) and z_lo (the one before it).
+inline bool march(const Volume& vol, const float q0[3], const Ray& r, int32_t max_steps, float* z_lo, float* z_hi) {
+  const int32_t B = vol.B, G = vol.G;
+  const float S = static_cast<float>(vol.S);
+  const float vs = vol.vs, mu = vol.mu;
+  const int64_t FV = static_cast<int64_t>(vol.F) * vol.V;
+  float z = r.zs, z_prev = r.zs, v_prev = 0.0f;
+  bool ok_prev = false, hit = false;
+  for (int32_t step = 0; step < max_steps; ++step) {
+    float q[3], b[3];
+    bool inside = true;
+    for (int a = 0; a < 3; ++a) {
+      q[a] = q0[a] + z * r.dq[a];
+      b[a] = std::floor(q[a]);
+      inside = inside && (b[a] >= 0.0f) && (b[a] < static_cast<float>(G));
+    }
+    int32_t bi[3], l[3];
+    for (int a = 0; a < 3; ++a) {
+      bi[a] = static_cast<int32_t>(std::min(std::max(b[a], 0.0f), static_cast<float>(G - 1)));
+      l[a] = static_cast<int32_t>(std::min(std::max(std::floor((q[a] - b[a]) * static_cast<float>(B)), 0.0f),
+                                           static_cast<float>(B - 1)));
+    }
+    const int32_t cb = inside ? vol.code[(bi[0] * G + bi[1]) * G + bi[2]] : -2;
+    const bool alloc = cb >= 0;
+    const float v = vol.flat[static_cast<int64_t>(std::max(cb, 0)) * FV + (l[0] * B + l[1]) * B + l[2]];
+    const bool crossing = alloc && ok_prev && (v_prev > 0.0f) && (v < 0.0f);
+    const float size = cb == -1 ? 1.0f : S;
+    float jump = 0.0f;
+    for (int a = 0; a < 3; ++a) {
+      const float cell = std::floor(q[a] / size) * size;
+      const bool moving = std::fabs(r.dq[a]) > 1e-12f;
+      float t_exit = (r.dq[a] > 0.0f ? cell + size - q[a] : cell - q[a]) / (moving ? r.dq[a] : 1e-12f);
+      t_exit = moving ? t_exit : INFINITY;
+      jump = a == 0 ? t_exit : std::min(jump, t_exit);
+    }
+    jump = jump + 0.05f * vs / r.nrm;
+    float trace = std::min(std::max(std::fabs(v) * mu, 0.5f * vs), (v > 0.99f ? 0.8f : 0.5f) * mu) / r.nrm;
+    const bool secant = ok_prev && alloc && (v > 0.0f) && (v < v_prev) && (v_prev < 0.99f);
+    const float aim = (z - z_prev) * v / (secant ? v_prev - v : 1.0f) + 0.5f * vs / r.nrm;
+    if (secant) trace = std::min(std::max(aim, 0.5f * vs / r.nrm), 0.8f * mu / r.nrm);
+    const bool move = !crossing;
+    const float z_new = move ? z + (alloc ? trace : jump) : z;
+    if (move) {
+      z_prev = z;
+      v_prev = v;
+      ok_prev = alloc;
+    }
+    z = z_new;
+    hit = hit || crossing;
+    if (crossing || z_new > r.ze) break;
+  }
+  *z_lo = z_prev;
+  *z_hi = z;
+  return hit;
+}
+
+inline float secant_z(float zl, float vl, float zh, float vh) {
+  const float z = zl + (zh - zl) * vl / (vl - vh > 1e-12f ? vl - vh : 1.0f);
+  return std::min(std::max(z, zl), zh);
+}
+
+// Refinement of a hit: the crossing depth and the central-difference gradient (unnormalised).
+inline bool refine(const Volume& vol, const float o[3], const Ray& r, float z_lo, float z_hi, int32_t steps, float* z_out,
+                   float g[3]) {
+  const float vs = vol.vs;
+  auto at = [&](float z, int axis, float offset, float p[3]) {
+    for (int a = 0; a < 3; ++a) p[a] = o[a] + z * r.d[a] + (a == axis ? offset : 0.0f);
+  };
+  z_lo = std::max(z_lo, r.zs);
+  const float widen = 2.0f * vs / r.nrm;
+  const float z_lo2 = z_lo - widen, z_hi2 = z_hi + widen;
+  float p[3];
+  bool ok_lo, ok_hi, ok2, ok3;
+  at(z_lo, -1, 0.0f, p);
+  float v_lo = trilinear(vol, p, nullptr, &ok_lo);
+  at(z_hi, -1, 0.0f, p);
+  float v_hi = trilinear(vol, p, nullptr, &ok_hi);
+  at(z_lo2, -1, 0.0f, p);
+  const float v2 = trilinear(vol, p, nullptr, &ok2);
+  at(z_hi2, -1, 0.0f, p);
+  const float v3 = trilinear(vol, p, nullptr, &ok3);
+  const bool grow_lo = !(ok_lo && v_lo > 0.0f);
+  const bool grow_hi = !(ok_hi && v_hi < 0.0f);
+  if (grow_lo) z_lo = z_lo2, v_lo = v2, ok_lo = ok2;
+  if (grow_hi) z_hi = z_hi2, v_hi = v3, ok_hi = ok3;
+  const bool h = ok_lo && ok_hi && (v_lo > 0.0f) && (v_hi < 0.0f);
+  float z = secant_z(z_lo, v_lo, z_hi, v_hi);
+  for (int32_t it = 0; it < steps; ++it) {
+    float grad[3];
+    at(z, -1, 0.0f, p);
+    const float val = trilinear(vol, p, grad, nullptr);
+    const bool pos = val > 0.0f;
+    if (pos) z_lo = z, v_lo = val;
+    else z_hi = z, v_hi = val;
+    const float slope = (grad[0] * r.d[0] + grad[2] * r.d[2]) + grad[1] * r.d[1];
+    const float newton = z - val / (slope < 0.0f ? slope : -1.0f);
+    const bool inside = (slope < 0.0f) && (newton > z_lo) && (newton < z_hi);
+    z = inside ? newton : secant_z(z_lo, v_lo, z_hi, v_hi);
+  }
+  float vals[6];
+  for (int a = 0; a < 3; ++a)
+    for (int sgn = 0; sgn < 2; ++sgn) {
+      at(z, a, sgn == 0 ? vs : -vs, p);
+      vals[2 * a + sgn] = trilinear(vol, p, nullptr, nullptr);
+    }
+  for (int a = 0; a < 3; ++a) g[a] = vals[2 * a] - vals[2 * a + 1];
+  *z_out = z;
+  return h;
+}
+
+struct CastWork {
+  Volume vol;
+  float q0[3], o[3];
+  const float *dq, *d, *nrm, *zs, *ze;
+  const bool* alive;
+  bool* hit;
+  float *z, *g;
+  int64_t n, group;
+  int32_t max_steps, refine_steps;
+  std::atomic<int64_t> next{0}, done{0};
+  std::mutex m;
+  std::condition_variable cv;
+
+  void ray(int64_t i) {
+    hit[i] = false, z[i] = 0.0f, g[i] = g[n + i] = g[2 * n + i] = 0.0f;
+    if (!alive[i]) return;
+    Ray r;
+    for (int a = 0; a < 3; ++a) r.dq[a] = dq[a * n + i], r.d[a] = d[a * n + i];
+    r.nrm = nrm[i], r.zs = zs[i], r.ze = ze[i];
+    float z_lo, z_hi;
+    if (!march(vol, q0, r, max_steps, &z_lo, &z_hi)) return;
+    float zz, gg[3];
+    hit[i] = refine(vol, o, r, z_lo, z_hi, refine_steps, &zz, gg);
+    z[i] = zz;
+    for (int a = 0; a < 3; ++a) g[a * n + i] = gg[a];
+  }
+
+  void run() {
+    for (;;) {
+      const int64_t lo = next.fetch_add(1) * group;
+      if (lo >= n) return;
+      const int64_t hi = std::min(n, lo + group);
+      for (int64_t i = lo; i < hi; ++i) ray(i);
+      if (done.fetch_add(hi - lo) + (hi - lo) == n) {
+        std::lock_guard<std::mutex> lock(m);
+        cv.notify_all();
+      }
+    }
+  }
+};
+
+ffi::Error Cast(ffi::ThreadPool pool_threads, ffi::Buffer<ffi::F32> voxels, ffi::Buffer<ffi::S32> block_index,
+                ffi::Buffer<ffi::S32> code, ffi::Buffer<ffi::F32> dq, ffi::Buffer<ffi::F32> d, ffi::Buffer<ffi::F32> nrm,
+                ffi::Buffer<ffi::F32> zs, ffi::Buffer<ffi::F32> ze, ffi::Buffer<ffi::PRED> alive,
+                ffi::Buffer<ffi::F32> scal, int32_t block_size, int32_t grid, int32_t resolution, int32_t super_cell,
+                int32_t max_steps, int32_t refine_steps, ffi::ResultBuffer<ffi::PRED> hit_out,
+                ffi::ResultBuffer<ffi::F32> z_out, ffi::ResultBuffer<ffi::F32> g_out) {
+  // scal: q0 (3, the camera centre in block units), o (3, camera centre), origin (3), voxel size, mu
+  auto vd = voxels.dimensions();
+  if (vd.size() != 3) return ffi::Error::InvalidArgument("voxels must be (C, F, V)");
+  auto w = std::make_shared<CastWork>();
+  Volume& vol = w->vol;
+  vol.flat = voxels.typed_data();
+  vol.block_index = block_index.typed_data();
+  vol.code = code.typed_data();
+  vol.B = block_size, vol.G = grid, vol.R = resolution, vol.S = super_cell;
+  vol.F = static_cast<int32_t>(vd[1]), vol.V = static_cast<int32_t>(vd[2]);
+  const float* c = scal.typed_data();
+  for (int a = 0; a < 3; ++a) w->q0[a] = c[a], w->o[a] = c[3 + a], vol.origin[a] = c[6 + a];
+  vol.vs = c[9], vol.mu = c[10];
+  w->n = nrm.element_count();
+  w->dq = dq.typed_data(), w->d = d.typed_data(), w->nrm = nrm.typed_data(), w->zs = zs.typed_data();
+  w->ze = ze.typed_data(), w->alive = alive.typed_data();
+  w->hit = hit_out->typed_data(), w->z = z_out->typed_data(), w->g = g_out->typed_data();
+  w->max_steps = max_steps, w->refine_steps = refine_steps;
+  w->group = 256;
+  const int64_t n = w->n;
+  if (n == 0) return ffi::Error::Success();
+  const int64_t helpers = std::min<int64_t>(pool_threads.num_threads(), (n + w->group - 1) / w->group - 1);
+  for (int64_t t = 0; t < helpers; ++t) pool_threads.Schedule([w] { w->run(); });
+  w->run();
+  std::unique_lock<std::mutex> lock(w->m);
+  w->cv.wait(lock, [&] { return w->done.load() == n; });
+  return ffi::Error::Success();
+}
+
 }  // namespace
 
 // Nanoseconds spent in the kernel since the library was loaded (a diagnostic for benchmarks).
@@ -373,6 +623,29 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JmvpsTsdfIntegrate, Integrate,
                                   .Attr<float>("max_weight")
                                   .Ret<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::PRED>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JmvpsTsdfCast, Cast,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::PRED>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Attr<int32_t>("block_size")
+                                  .Attr<int32_t>("grid")
+                                  .Attr<int32_t>("resolution")
+                                  .Attr<int32_t>("super_cell")
+                                  .Attr<int32_t>("max_steps")
+                                  .Attr<int32_t>("refine_steps")
+                                  .Ret<ffi::Buffer<ffi::PRED>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JmvpsTsdfActivate, Activate,
                               ffi::Ffi::Bind()
