@@ -5,7 +5,9 @@ For each shared mesh (scaled to a 4 cm radius), simulates the paper's 36-view ca
 depth maps into a 512^3 volume and into Open3D's ``VoxelBlockGrid`` at the same voxel size and
 truncation, and compares both meshes with the visible ground-truth surface
 (``jmvps.metrics.mesh_metrics``: F-score at 0.5 mm, Chamfer-L1). Also prints the sampling
-floor (ground truth against an independent sampling of itself).
+floor (ground truth against an independent sampling of itself), and the per-frame integration
+time of both (wall, median over ``--timing-rounds`` rounds of all 36 frames, the two methods
+alternating, each round's first frame left out; issue 6: ours / Open3D <= 1).
 
 Volume bounds (``--bounds``): ``all`` (default), the box of every view's back-projected depth
 grown by 10 % of its largest side on each side; ``first``, ``jmvps.tsdf.bounds_from_depth`` of
@@ -129,6 +131,9 @@ def main():
                         help="extract_mesh seen_inside_voxels: mesh min(tsdf, min_distance - this) (off: 0)")
     parser.add_argument("--plain", action="store_true",
                         help="library defaults: no depth slope, full behind band, no min_distance")
+    parser.add_argument("--timing-rounds", type=int, default=3,
+                        help="rounds of both fusions, alternating, for the per-frame integration times (median over "
+                             "all rounds' frames but each round's first)")
     parser.add_argument("--only", default=None, help="comma-separated mesh names to evaluate")
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "eval_tsdf.json"))
     args = parser.parse_args()
@@ -155,14 +160,18 @@ def main():
         else:
             bounds = all_view_bounds(depths, masks, K, poses)
 
-        state = tsdf.init(bounds, args.resolution, truncation_voxels=args.truncation, touch_stride=args.touch_stride,
-                          block_size=args.block_size, **fusion)
-        times = []
-        for depth, mask, T in zip(depths, masks, poses):
-            t0 = time.perf_counter()
-            state = tsdf.integrate(state, depth, mask, K, T)
-            jax.block_until_ready(state.voxels)
-            times.append(time.perf_counter() - t0)
+        def fuse_ours():
+            state = tsdf.init(bounds, args.resolution, truncation_voxels=args.truncation, touch_stride=args.touch_stride,
+                              block_size=args.block_size, **fusion)
+            times = []
+            for depth, mask, T in zip(depths, masks, poses):
+                t0 = time.perf_counter()
+                state = tsdf.integrate(state, depth, mask, K, T)
+                jax.block_until_ready(state.voxels)
+                times.append(time.perf_counter() - t0)
+            return state, times[1:]  # (the first frame of the first mesh compiles)
+
+        state, times = fuse_ours()
         t0, c0 = time.perf_counter(), time.process_time()
         ours = tsdf.extract_mesh(state, method="blocks", weight_threshold=args.weight_threshold,
                                  max_edge_step=args.max_edge_step, max_seen_voxels=args.max_seen_voxels,
@@ -175,15 +184,21 @@ def main():
             "blocks": int(state.num_blocks),
             "status": int(state.status),
             "ours": metrics.mesh_metrics(ours, mesh, num_samples=args.samples, visibility=visibility).as_dict()
-            | {"integrate_ms_median": 1e3 * float(np.median(times[1:])), "extract_s": t_mesh, "extract_cpu_s": c_mesh,
+            | {"integrate_ms_median": 1e3 * float(np.median(times)), "extract_s": t_mesh, "extract_cpu_s": c_mesh,
                "vertices": len(ours.vertices)},
             "sampling_floor": metrics.mesh_metrics(mesh, mesh, num_samples=args.samples, visibility=visibility,
                                                    seed=7).as_dict(),
         }
         if not args.no_open3d:
             o3d_mesh, o3d_times, o3d_t_mesh = open3d_fuse(depths, masks, K, poses, float(state.voxel_size), args.truncation)
+            o3d_times = o3d_times[1:]
+            # more timing rounds, the two methods alternating (the volumes are not used again)
+            for _ in range(args.timing_rounds - 1):
+                times += fuse_ours()[1]
+                o3d_times += open3d_fuse(depths, masks, K, poses, float(state.voxel_size), args.truncation)[1][1:]
+            row["ours"]["integrate_ms_median"] = 1e3 * float(np.median(times))
             row["open3d"] = metrics.mesh_metrics(o3d_mesh, mesh, num_samples=args.samples, visibility=visibility).as_dict() | {
-                "integrate_ms_median": 1e3 * float(np.median(o3d_times[1:])), "extract_s": o3d_t_mesh,
+                "integrate_ms_median": 1e3 * float(np.median(o3d_times)), "extract_s": o3d_t_mesh,
                 "vertices": len(o3d_mesh.vertices)}
         results["meshes"][name] = row
         line = (f"{name:16s} voxel {row['voxel_size_mm']:.3f} mm | ours F {row['ours']['fscore']:.4f} "
@@ -193,6 +208,10 @@ def main():
                      f" (P {row['open3d']['precision']:.4f} R {row['open3d']['recall']:.4f})")
         line += f" | floor F {row['sampling_floor']['fscore']:.4f} CD {row['sampling_floor']['chamfer_l1_mm']:.4f} mm"
         line += f" | extract {t_mesh:.2f} s (cpu {c_mesh:.2f} s)"
+        line += f" | integrate {row['ours']['integrate_ms_median']:.1f} ms per frame"
+        if "open3d" in row:
+            o3d_ms = row["open3d"]["integrate_ms_median"]
+            line += f" (open3d {o3d_ms:.1f} ms: ours / open3d {row['ours']['integrate_ms_median'] / o3d_ms:.2f})"
         print(line, flush=True)
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out, "w") as f:
