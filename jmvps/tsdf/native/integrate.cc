@@ -176,30 +176,38 @@ void update_block(const Params& p, int64_t i, Scratch& sc) {
   p.surface[s] = below != 0;
 }
 
-struct Work {
-  Params p;
-  int64_t count, group;
-  std::atomic<int64_t> next{0};
-  std::atomic<int64_t> done{0};
-  std::mutex m;
-  std::condition_variable cv;
-
-  void run() {
-    Scratch sc;
-    sc.resize(p.voxels);
+// Runs body(i) for i in [0, n) in groups of `group`, on the caller thread and on up to
+// pool.num_threads() tasks of XLA's intra-op pool pulling groups from an atomic counter; returns
+// when every group is done. `make_body()` gives each participating thread its own body (with its
+// own scratch). Both must hold copies, not references to the caller's frame: a task the pool
+// starts late, after the caller returned, finds no group left but still runs make_body().
+template <typename MakeBody>
+void parallel_for(ffi::ThreadPool& pool, int64_t n, int64_t group, MakeBody make_body) {
+  struct Shared {
+    std::atomic<int64_t> next{0}, done{0};
+    std::mutex m;
+    std::condition_variable cv;
+  };
+  auto sh = std::make_shared<Shared>();
+  auto run = [sh, n, group, make_body]() {
+    auto body = make_body();
     for (;;) {
-      const int64_t g = next.fetch_add(1);
-      const int64_t lo = g * group;
-      if (lo >= count) return;
-      const int64_t hi = std::min(count, lo + group);
-      for (int64_t i = lo; i < hi; ++i) update_block(p, i, sc);
-      if (done.fetch_add(hi - lo) + (hi - lo) == count) {
-        std::lock_guard<std::mutex> lock(m);
-        cv.notify_all();
+      const int64_t lo = sh->next.fetch_add(1) * group;
+      if (lo >= n) return;
+      const int64_t hi = std::min(n, lo + group);
+      for (int64_t i = lo; i < hi; ++i) body(i);
+      if (sh->done.fetch_add(hi - lo) + (hi - lo) == n) {
+        std::lock_guard<std::mutex> lock(sh->m);
+        sh->cv.notify_all();
       }
     }
-  }
-};
+  };
+  const int64_t helpers = std::min<int64_t>(pool.num_threads(), (n + group - 1) / group - 1);
+  for (int64_t t = 0; t < helpers; ++t) pool.Schedule(decltype(run)(run));  // (a copy per task)
+  run();
+  std::unique_lock<std::mutex> lock(sh->m);
+  sh->cv.wait(lock, [&] { return sh->done.load() == n; });
+}
 
 ffi::Error Integrate(ffi::ThreadPool pool_threads, ffi::Buffer<ffi::F32> pool_in, ffi::Buffer<ffi::PRED> surface_in,
                      ffi::Buffer<ffi::S32> slots, ffi::Buffer<ffi::F32> corners, ffi::Buffer<ffi::F32> offsets,
@@ -249,15 +257,11 @@ ffi::Error Integrate(ffi::ThreadPool pool_threads, ffi::Buffer<ffi::F32> pool_in
   if (n == 0) return ffi::Error::Success();
 
   const auto t0 = std::chrono::steady_clock::now();
-  auto work = std::make_shared<Work>();
-  work->p = p;
-  work->count = n;
-  work->group = 16;
-  const int64_t helpers = std::min<int64_t>(pool_threads.num_threads(), (n + work->group - 1) / work->group - 1);
-  for (int64_t t = 0; t < helpers; ++t) pool_threads.Schedule([work] { work->run(); });
-  work->run();
-  std::unique_lock<std::mutex> lock(work->m);
-  work->cv.wait(lock, [&] { return work->done.load() == n; });
+  parallel_for(pool_threads, n, 16, [p] {
+    Scratch sc;
+    sc.resize(p.voxels);
+    return [p, sc](int64_t i) mutable { update_block(p, i, sc); };
+  });
   g_nanos += std::chrono::duration_cast<std::chrono::nanoseconds>(std::chrono::steady_clock::now() - t0).count();
   return ffi::Error::Success();
 }
@@ -285,7 +289,7 @@ ffi::Error Activate(ffi::Buffer<ffi::F32> depth, ffi::Buffer<ffi::F32> rays, ffi
   // depth (h, w) of the touching pixels (0 = none); rays (3, h, w) world direction per unit depth;
   // scal: t (3), origin (3), block size in metres, mu
   const int64_t n = depth.element_count();
-  if (rays.element_count() != 3 * n) return ffi::Error::InvalidArgument("rays must be (3, h, w) like depth");
+  if (static_cast<int64_t>(rays.element_count()) != 3 * n) return ffi::Error::InvalidArgument("rays must be (3, h, w) like depth");
   const float* d = depth.typed_data();
   const float* ray = rays.typed_data();
   const float* c = scal.typed_data();
@@ -518,46 +522,31 @@ inline bool refine(const Volume& vol, const float o[3], const Ray& r, float z_lo
   return h;
 }
 
-struct CastWork {
+struct CastParams {
   Volume vol;
   float q0[3], o[3];
   const float *dq, *d, *nrm, *zs, *ze;
   const bool* alive;
   bool* hit;
   float *z, *g;
-  int64_t n, group;
+  int64_t n;
   int32_t max_steps, refine_steps;
-  std::atomic<int64_t> next{0}, done{0};
-  std::mutex m;
-  std::condition_variable cv;
-
-  void ray(int64_t i) {
-    hit[i] = false, z[i] = 0.0f, g[i] = g[n + i] = g[2 * n + i] = 0.0f;
-    if (!alive[i]) return;
-    Ray r;
-    for (int a = 0; a < 3; ++a) r.dq[a] = dq[a * n + i], r.d[a] = d[a * n + i];
-    r.nrm = nrm[i], r.zs = zs[i], r.ze = ze[i];
-    float z_lo, z_hi;
-    if (!march(vol, q0, r, max_steps, &z_lo, &z_hi)) return;
-    float zz, gg[3];
-    hit[i] = refine(vol, o, r, z_lo, z_hi, refine_steps, &zz, gg);
-    z[i] = zz;
-    for (int a = 0; a < 3; ++a) g[a * n + i] = gg[a];
-  }
-
-  void run() {
-    for (;;) {
-      const int64_t lo = next.fetch_add(1) * group;
-      if (lo >= n) return;
-      const int64_t hi = std::min(n, lo + group);
-      for (int64_t i = lo; i < hi; ++i) ray(i);
-      if (done.fetch_add(hi - lo) + (hi - lo) == n) {
-        std::lock_guard<std::mutex> lock(m);
-        cv.notify_all();
-      }
-    }
-  }
 };
+
+void cast_ray(const CastParams& c, int64_t i) {
+  const int64_t n = c.n;
+  c.hit[i] = false, c.z[i] = 0.0f, c.g[i] = c.g[n + i] = c.g[2 * n + i] = 0.0f;
+  if (!c.alive[i]) return;
+  Ray r;
+  for (int a = 0; a < 3; ++a) r.dq[a] = c.dq[a * n + i], r.d[a] = c.d[a * n + i];
+  r.nrm = c.nrm[i], r.zs = c.zs[i], r.ze = c.ze[i];
+  float z_lo, z_hi;
+  if (!march(c.vol, c.q0, r, c.max_steps, &z_lo, &z_hi)) return;
+  float zz, gg[3];
+  c.hit[i] = refine(c.vol, c.o, r, z_lo, z_hi, c.refine_steps, &zz, gg);
+  c.z[i] = zz;
+  for (int a = 0; a < 3; ++a) c.g[a * n + i] = gg[a];
+}
 
 ffi::Error Cast(ffi::ThreadPool pool_threads, ffi::Buffer<ffi::F32> voxels, ffi::Buffer<ffi::S32> block_index,
                 ffi::Buffer<ffi::S32> code, ffi::Buffer<ffi::F32> dq, ffi::Buffer<ffi::F32> d, ffi::Buffer<ffi::F32> nrm,
@@ -568,29 +557,22 @@ ffi::Error Cast(ffi::ThreadPool pool_threads, ffi::Buffer<ffi::F32> voxels, ffi:
   // scal: q0 (3, the camera centre in block units), o (3, camera centre), origin (3), voxel size, mu
   auto vd = voxels.dimensions();
   if (vd.size() != 3) return ffi::Error::InvalidArgument("voxels must be (C, F, V)");
-  auto w = std::make_shared<CastWork>();
-  Volume& vol = w->vol;
+  CastParams w;
+  Volume& vol = w.vol;
   vol.flat = voxels.typed_data();
   vol.block_index = block_index.typed_data();
   vol.code = code.typed_data();
   vol.B = block_size, vol.G = grid, vol.R = resolution, vol.S = super_cell;
   vol.F = static_cast<int32_t>(vd[1]), vol.V = static_cast<int32_t>(vd[2]);
   const float* c = scal.typed_data();
-  for (int a = 0; a < 3; ++a) w->q0[a] = c[a], w->o[a] = c[3 + a], vol.origin[a] = c[6 + a];
+  for (int a = 0; a < 3; ++a) w.q0[a] = c[a], w.o[a] = c[3 + a], vol.origin[a] = c[6 + a];
   vol.vs = c[9], vol.mu = c[10];
-  w->n = nrm.element_count();
-  w->dq = dq.typed_data(), w->d = d.typed_data(), w->nrm = nrm.typed_data(), w->zs = zs.typed_data();
-  w->ze = ze.typed_data(), w->alive = alive.typed_data();
-  w->hit = hit_out->typed_data(), w->z = z_out->typed_data(), w->g = g_out->typed_data();
-  w->max_steps = max_steps, w->refine_steps = refine_steps;
-  w->group = 256;
-  const int64_t n = w->n;
-  if (n == 0) return ffi::Error::Success();
-  const int64_t helpers = std::min<int64_t>(pool_threads.num_threads(), (n + w->group - 1) / w->group - 1);
-  for (int64_t t = 0; t < helpers; ++t) pool_threads.Schedule([w] { w->run(); });
-  w->run();
-  std::unique_lock<std::mutex> lock(w->m);
-  w->cv.wait(lock, [&] { return w->done.load() == n; });
+  w.n = nrm.element_count();
+  w.dq = dq.typed_data(), w.d = d.typed_data(), w.nrm = nrm.typed_data(), w.zs = zs.typed_data();
+  w.ze = ze.typed_data(), w.alive = alive.typed_data();
+  w.hit = hit_out->typed_data(), w.z = z_out->typed_data(), w.g = g_out->typed_data();
+  w.max_steps = max_steps, w.refine_steps = refine_steps;
+  if (w.n > 0) parallel_for(pool_threads, w.n, 256, [w] { return [w](int64_t i) { cast_ray(w, i); }; });
   return ffi::Error::Success();
 }
 
