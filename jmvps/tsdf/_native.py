@@ -79,8 +79,16 @@ def _build(cxx: str, include: str) -> str:
     path = os.path.join(folder, f"tsdf_integrate_{key}.so")
     if os.path.exists(path):
         return path
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".so", dir=folder)
+    try:
+        os.makedirs(folder, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(suffix=".so", dir=folder)
+    except OSError:  # a read-only cache: build into this user's temporary folder instead
+        folder = os.path.join(tempfile.gettempdir(), f"jmvps-native-{os.getuid() if hasattr(os, 'getuid') else 0}")
+        path = os.path.join(folder, f"tsdf_integrate_{key}.so")
+        if os.path.exists(path):
+            return path
+        os.makedirs(folder, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(suffix=".so", dir=folder)
     os.close(fd)
     try:
         cmd = [cxx, *_FLAGS, "-I", include, _SOURCE, "-o", tmp]

@@ -5,6 +5,7 @@ and a failed build falls back to the XLA loop with a warning."""
 import os
 import subprocess
 import sys
+import tempfile
 
 import jax
 import jax.numpy as jnp
@@ -192,3 +193,20 @@ def test_native_ray_cast_equals_the_xla_one(options):
         assert np.mean(da[hit] == db[hit]) > 0.95
         np.testing.assert_allclose(db[hit], da[hit], rtol=1e-5)  # a march step is ~1e-2 relative here
         np.testing.assert_allclose(nb[hit], na[hit], atol=1e-3)
+
+
+def test_unwritable_cache_builds_in_the_temporary_folder(tmp_path):
+    """A cache folder that cannot be created (here: below a regular file) does not cost the
+    kernel: it is built into the user's temporary folder instead."""
+    _require_native()
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    code = ("from jmvps.tsdf import _native\n"
+            "print(_native.available(), _native.library_path())\n")
+    env = dict(os.environ, JMVPS_CACHE_DIR=str(blocker / "cache"), PYTHONPATH=os.pathsep.join(sys.path))
+    env.pop("JMVPS_NATIVE", None)
+    env.pop("CXX", None)
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600)
+    assert run.returncode == 0, run.stderr[-3000:]
+    ok, path = run.stdout.split()
+    assert ok == "True" and path.startswith(tempfile.gettempdir()), run.stdout
