@@ -58,13 +58,15 @@ at second order; eval_tsdf: beetle Chamfer 0.0961 -> 0.0963 mm, the other meshes
 Native kernel (``TsdfConfig.native``, the default on CPU): the loop over chunks is replaced by
 one XLA FFI custom call (``native/integrate.cc``, built on first use, ``_native``) that runs the
 same per-voxel arithmetic block by block on the caller thread and XLA's intra-op pool, in place
-(the pool and ``block_surface`` are aliased to its outputs; block activation, allocation and the
-pixel features stay in XLA). Volumes are bit-identical to the XLA loop's for every option
-(tests/tsdf/test_tsdf_native.py). ``bench_tsdf.py`` (bunny, 3 rounds, load 1.0-1.7, wall per
-frame, median): defaults 11.3 -> 6.7 ms (1.26 -> 0.75 of Open3D's VoxelBlockGrid, 8.9 ms),
-the depth slope + 2-voxel behind band + ``min_distance`` 20.1 -> 8.6 ms (2.25 -> 0.96),
-``fuse_normals`` 1.28. Of the defaults' 6.7 ms the kernel takes ~3.3 ms; it is vectorised
-(AVX2 with ``-march=native``) except for the per-voxel pixel gathers.
+(the pool and ``block_surface`` are aliased to its outputs), and the block activation (the
+touched blocks and their compaction, ``_activate``) is a second one; the allocation, the depth
+slope and the pixel features stay in XLA. Volumes are bit-identical to the XLA code's for every
+option (tests/tsdf/test_tsdf_native.py). ``bench_tsdf.py`` (bunny, 3 rounds, load 1.1-1.4, wall
+per frame, median): defaults 6.8 ms against 15.4 ms with the XLA code (0.74 / 1.66 of Open3D's
+VoxelBlockGrid, 9.3 ms), the depth slope + 2-voxel behind band + ``min_distance`` 7.3 / 20.1 ms
+(0.78 / 2.17), ``fuse_normals`` 1.17. The update kernel takes ~3.3 ms of the defaults' frame
+(vectorised, AVX2 with ``-march=native``, except for the per-voxel pixel gathers), the
+activation ~0.9 ms (XLA: 1.9 ms).
 """
 
 from __future__ import annotations
