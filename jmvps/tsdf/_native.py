@@ -32,6 +32,10 @@ TARGET_CAST = "jmvps_tsdf_cast"
 _SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "native", "integrate.cc")
 # -march=native: the kernel is built where it runs (the host's CPU features are part of the cache
 # key); -fno-trapping-math lets GCC vectorise the selects of the update (5.5 -> 3.3 ms per frame).
+# GCC's default -ffp-contract=fast is kept on purpose: XLA:CPU contracts multiply-adds into FMAs
+# too, and with it the ray cast matches XLA's depths exactly on 99.6-99.8 % of the hits (77-82 %
+# with -ffp-contract=off). The compiler's contraction choices can change with the code around
+# them, so a kernel edit may move results by float rounding (same build: bit-reproducible).
 _FLAGS = ["-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno", "-fno-trapping-math", "-w"]
 
 _lock = threading.Lock()
