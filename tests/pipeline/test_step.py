@@ -91,14 +91,18 @@ def test_step_matches_session(capture, models, stepped):
     assert int(state.num_fused) == sum(r.fused for r in session.results) == len(outs)
 
 
-def test_first_view_depth_is_metric(capture, stepped):
-    """The first view's refined depth at its absolute scale: the LED ring's inverse-square cue
-    (``light_depth_scale="depth"``, the default) on this 64-px capture is good to ~1 %; the
-    standoff guess it replaces is off by the object's depth extent."""
-    _, gt = capture
-    _, _, outs, _ = stepped
-    assert CONFIG.light_depth_scale == "depth"
-    d, g = np.asarray(outs[0].depth), gt.views[0]
+def test_first_view_depth_is_metric(stepped):
+    """The first view's refined depth at its absolute scale from the LED ring's inverse-square
+    cue (``light_depth_scale="depth"``, the default), on a capture 5 % closer than the config's
+    stand-off guess (0.10 m): within 1.5 % on this 64-px capture (measured 0.4 %), where the
+    stand-off guess alone (``light_depth_scale="off"``) is 5.1 % off."""
+    params, _, _, _ = stepped
+    assert CONFIG.light_depth_scale == "depth" and CONFIG.standoff == 0.10
+    cfg = dataclasses.replace(sim.SimConfig(), num_stops=1, image_size=(64, 64), fx=62.0, fy=60.0, cx=31.7, cy=32.4,
+                              distance=0.095)
+    cap, gt = sim.simulate_capture(sim.make_object("sculpture", seed=0), cfg, seed=0)
+    _, out = jmvps.step(params, pipeline.init_state(params), pipeline.StepView.from_view(cap.views[0]))
+    d, g = np.asarray(out.depth), gt.views[0]
     m = (d > 0) & g.mask
     assert m.sum() > 500
     assert abs(np.median(g.depth[m] / d[m]) - 1.0) < 1.5e-2
