@@ -217,9 +217,6 @@ def _activate(state: TsdfVolume, d, K, T_world_cam):
         ids, count = _compact(touched, cfg.active)
         return ids, count, coarse
 
-    if not (cfg.native and _native.available()):
-        return xla()
-
     def native():
         H, W = d.shape
         S = cfg.touch_stride
@@ -233,7 +230,7 @@ def _activate(state: TsdfVolume, d, K, T_world_cam):
                                   max_crossings=np.int32(max_crossings(cfg)))
         return ids, count[0], coarse[0]
 
-    return lax.platform_dependent(cpu=native, default=xla)
+    return _native.dispatch(cfg.native, native, xla)
 
 
 def _touched_blocks(state: TsdfVolume, d, K, T_world_cam):
@@ -588,16 +585,13 @@ def _integrate_impl(state: TsdfVolume, depth, mask, K, T_world_cam, weight, norm
         n_chunks = (n_active + CH - 1) // CH
         return tuple(lax.fori_loop(0, n_chunks, body, carry)[:2])
 
-    if cfg.native and _native.available():
-        def native_update():
-            lo = state.origin + coords[:cfg.active].astype(jnp.float32) * (B * vs)
-            cam_corners = _rotate(lo, R_cw.T) + t_cw
-            return _native_update(state, slots[:cfg.active], cam_corners, off, table, (H, W),
-                                  jnp.stack([fx, fy, skew, cx, cy]), frame_weight, has_weight, n_active)
+    def native_update():
+        lo = state.origin + coords[:cfg.active].astype(jnp.float32) * (B * vs)
+        cam_corners = _rotate(lo, R_cw.T) + t_cw
+        return _native_update(state, slots[:cfg.active], cam_corners, off, table, (H, W),
+                              jnp.stack([fx, fy, skew, cx, cy]), frame_weight, has_weight, n_active)
 
-        pool, surface = lax.platform_dependent(cpu=native_update, default=xla_loop)
-    else:
-        pool, surface = xla_loop()
+    pool, surface = _native.dispatch(cfg.native, native_update, xla_loop)
 
     status = (
         jnp.where(ok, 0, STATUS_BAD_POSE)

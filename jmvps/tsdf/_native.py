@@ -1,14 +1,15 @@
-"""The compiled CPU kernel of the TSDF voxel update (``native/integrate.cc``, an XLA FFI target).
+"""The compiled CPU kernels of ``jmvps.tsdf`` (``native/integrate.cc``, XLA FFI targets).
 
-``integrate`` runs its per-voxel update either as XLA code (a loop over chunks of blocks, the
-reference and the path on every other platform) or, on CPU, as this custom call inside the same
-jitted program. The C++ source ships with the package and is compiled on first use with the
-system's C++ compiler against jaxlib's FFI headers (``jax.ffi.include_dir()``), into
-``$JMVPS_CACHE_DIR/native``, else ``$XDG_CACHE_HOME/jmvps/native``, else
-``~/.cache/jmvps/native`` (one file per source / jaxlib / compiler hash; a few seconds, once).
+``integrate`` (the block activation and the per-voxel update) and ``render`` (the march and the
+refinement) run either as XLA code (the reference, and the path on every other platform) or, on
+CPU, as these custom calls inside the same jitted program (:func:`dispatch`). The C++ source
+ships with the package and is compiled on first use with the system's C++ compiler against
+jaxlib's FFI headers (``jax.ffi.include_dir()``), into ``$JMVPS_CACHE_DIR/native``, else
+``$XDG_CACHE_HOME/jmvps/native``, else ``~/.cache/jmvps/native`` (one file per source / jaxlib /
+compiler / CPU hash; a few seconds, once; a cache that cannot be written: the temporary folder).
 When no compiler is found or the build fails, ``available()`` is False with the reason in
-``unavailable_reason()``, and ``integrate`` uses the XLA loop (same result, slower: a warning says
-so once). ``JMVPS_NATIVE=0`` turns the kernel off; ``TsdfConfig(native=False)`` does so per volume.
+``unavailable_reason()``, and both use the XLA code (same result, slower: a warning says so
+once). ``JMVPS_NATIVE=0`` turns the kernels off; ``TsdfConfig(native=False)`` does so per volume.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import threading
 import warnings
 from typing import Optional
 
-__all__ = ["available", "unavailable_reason", "library_path", "TARGET", "TARGET_ACTIVATE", "TARGET_CAST"]
+__all__ = ["available", "unavailable_reason", "library_path", "dispatch", "TARGET", "TARGET_ACTIVATE", "TARGET_CAST"]
 
 TARGET = "jmvps_tsdf_integrate"
 TARGET_ACTIVATE = "jmvps_tsdf_activate"
@@ -149,3 +150,14 @@ def unavailable_reason() -> str:
 def library_path() -> Optional[str]:
     """The loaded shared library, or None."""
     return _load()["path"]
+
+
+def dispatch(enabled: bool, native, xla):
+    """``native()`` on CPU and ``xla()`` elsewhere (``lax.platform_dependent``: the other branch is
+    not compiled) when ``enabled`` (``TsdfConfig.native``) and the kernel is available, else
+    ``xla()``. Both must return the same pytree of arrays."""
+    if not (enabled and available()):
+        return xla()
+    from jax import lax
+
+    return lax.platform_dependent(cpu=native, default=xla)

@@ -60,6 +60,7 @@ __all__ = ["render", "sample_tsdf"]
 
 _NEAR = 1e-4  # nearest depth a ray starts at, metres
 _SPLAT_CHUNK = 4096  # pool slots splatted per step of _depth_range
+_PHASES = (16, 16, 32, 64, 128, 256, 512)  # march steps of the XLA render's phases (at most their sum)
 
 
 def _axis_cells(g, R: int, B: int):
@@ -390,7 +391,7 @@ def render(state: TsdfVolume, K, T_world_cam, shape, *, max_steps: int | None = 
         # jmvps.step's compile time.
         march_chunk = -(-n // 16)
         lengths, done_steps = [], 0
-        for length in (16, 16, 32, 64, 128, 256, 512):
+        for length in _PHASES:
             length = min(length, max_steps - done_steps)
             if length <= 0:
                 break
@@ -467,14 +468,11 @@ def render(state: TsdfVolume, K, T_world_cam, shape, *, max_steps: int | None = 
         hit, z, g = call(state.voxels, state.block_index, code.astype(jnp.int32), jnp.stack([d / block_m for d in dirs]),
                          jnp.stack(dirs), norm, z_start, z_end, alive, scal, block_size=np.int32(B), grid=np.int32(G),
                          resolution=np.int32(cfg.resolution), super_cell=np.int32(S),
-                         max_steps=np.int32(min(max_steps, 16 + 16 + 32 + 64 + 128 + 256 + 512)),  # the phases' total
+                         max_steps=np.int32(min(max_steps, sum(_PHASES))),  # the XLA march's total
                          refine_steps=np.int32(refine_steps))
         return hit, z, g[0], g[1], g[2]
 
-    if cfg.native and _native.available():
-        hit, z_hit, gx, gy, gz = lax.platform_dependent(cpu=native_cast, default=xla_cast)
-    else:
-        hit, z_hit, gx, gy, gz = xla_cast()
+    hit, z_hit, gx, gy, gz = _native.dispatch(cfg.native, native_cast, xla_cast)
     # world -> camera: R^T g, per axis
     n_cam = [gx * R[0, a] + gy * R[1, a] + gz * R[2, a] for a in range(3)]
     n_len = jnp.sqrt(_dot3(n_cam, n_cam))

@@ -1,29 +1,30 @@
-// jmvps.tsdf: the voxel update of one frame's active blocks, as an XLA FFI custom call (CPU).
+// jmvps.tsdf: the per-voxel and per-ray work of jmvps/tsdf, as XLA FFI custom calls (CPU).
 //
-// The same arithmetic as jmvps/tsdf/_integrate.py (`_sample`, `_update_channels`): for every
-// voxel of every active block, the nearest pixel of its projection, that pixel's features, the
-// truncated signed distance and its weight, and the Curless & Levoy running average of the
-// voxel's channels, in place. Block activation and pool allocation stay in JAX; this replaces
-// only the loop over chunks of blocks, which XLA:CPU runs as several loop fusions per chunk.
-// The blocks are shared by the caller thread and one task per extra thread of XLA's intra-op
-// pool, pulling groups of blocks from an atomic counter (a block is written by one thread).
+// Three handlers, each with the same float arithmetic as the XLA code it replaces (which stays
+// the reference and the path on other platforms):
+//   JmvpsTsdfIntegrate - the voxel update of one frame's active blocks (`_sample`,
+//     `_update_channels` of _integrate.py): the nearest pixel of every voxel's projection, its
+//     features, the truncated signed distance and its weight, and the Curless & Levoy running
+//     average of the voxel's channels, in place;
+//   JmvpsTsdfActivate - the blocks the frame's truncation segments touch (`_activate`);
+//   JmvpsTsdfCast - the march and the crossing refinement of `render` (_render.py), per ray.
+// Integrate and Cast share their work between the caller thread and tasks of XLA's intra-op
+// pool (`parallel_for`; a block or a ray is written by one thread).
 //
-// Layouts (row-major): pool (C, F, V) float32 with V = B^3 voxels at local index
+// Integrate's layouts (row-major): pool (C, F, V) float32 with V = B^3 voxels at local index
 // (lx * B + ly) * B + lz; surface (C,) bool; slots (A,) int32 (C = no slot); corners (A, 3)
 // float32 camera-frame lower block corners; offsets (V, 3) camera-frame voxel-centre offsets in
-// a block; table (H * W, P) float32 pixel features (interleaved); cam (5,) fx, fy, skew, cx, cy; scal (2,)
-// mu, frame weight; count (1,) int32 active blocks.
+// a block; table (H * W, P) float32 pixel features (interleaved); cam (5,) fx, fy, skew, cx, cy;
+// scal (2,) mu, frame weight; count (1,) int32 active blocks.
 //
 // Built on first use by jmvps/tsdf/_native.py against jaxlib's FFI headers.
 
 #include <algorithm>
-#include <chrono>
 #include <atomic>
 #include <cmath>
 #include <condition_variable>
 #include <cstdint>
 #include <memory>
-#include <climits>
 #include <mutex>
 #include <vector>
 
@@ -33,8 +34,6 @@ namespace ffi = xla::ffi;
 
 namespace {
 
-std::atomic<int64_t> g_nanos{0};  // total time spent in the kernel (diagnostics)
-
 struct Params {
   const float* corners;
   const int32_t* slots;
@@ -42,7 +41,7 @@ struct Params {
   const float* table;
   float* pool;
   bool* surface;
-  int64_t capacity, voxels, channels, pixels, width, height;
+  int64_t capacity, voxels, channels, width, height;
   float fx, fy, skew, cx, cy, mu, frame_weight;
   int32_t has_weight, depth_slope, num_attributes, track_min_distance, features;
   float full_ratio, behind_weight, front_weight, max_weight;
@@ -180,7 +179,7 @@ void update_block(const Params& p, int64_t i, Scratch& sc) {
 // pool.num_threads() tasks of XLA's intra-op pool pulling groups from an atomic counter; returns
 // when every group is done. `make_body()` gives each participating thread its own body (with its
 // own scratch). Both must hold copies, not references to the caller's frame: a task the pool
-// starts late, after the caller returned, finds no group left but still runs make_body().
+// starts late may still reach make_body() after the caller returned (it then finds no group).
 template <typename MakeBody>
 void parallel_for(ffi::ThreadPool& pool, int64_t n, int64_t group, MakeBody make_body) {
   struct Shared {
@@ -190,6 +189,7 @@ void parallel_for(ffi::ThreadPool& pool, int64_t n, int64_t group, MakeBody make
   };
   auto sh = std::make_shared<Shared>();
   auto run = [sh, n, group, make_body]() {
+    if (sh->next.load() * group >= n) return;  // started after all the work was taken
     auto body = make_body();
     for (;;) {
       const int64_t lo = sh->next.fetch_add(1) * group;
@@ -237,7 +237,6 @@ ffi::Error Integrate(ffi::ThreadPool pool_threads, ffi::Buffer<ffi::F32> pool_in
   p.channels = F;
   p.width = width;
   p.height = height;
-  p.pixels = static_cast<int64_t>(width) * height;
   const float* c = cam.typed_data();
   p.fx = c[0], p.fy = c[1], p.skew = c[2], p.cx = c[3], p.cy = c[4];
   p.mu = scal.typed_data()[0];
@@ -256,13 +255,11 @@ ffi::Error Integrate(ffi::ThreadPool pool_threads, ffi::Buffer<ffi::F32> pool_in
   const int64_t n = std::min<int64_t>(std::max<int32_t>(count_buf.typed_data()[0], 0), A);
   if (n == 0) return ffi::Error::Success();
 
-  const auto t0 = std::chrono::steady_clock::now();
   parallel_for(pool_threads, n, 16, [p] {
     Scratch sc;
     sc.resize(p.voxels);
     return [p, sc](int64_t i) mutable { update_block(p, i, sc); };
   });
-  g_nanos += std::chrono::duration_cast<std::chrono::nanoseconds>(std::chrono::steady_clock::now() - t0).count();
   return ffi::Error::Success();
 }
 
@@ -274,8 +271,8 @@ ffi::Error Integrate(ffi::ThreadPool pool_threads, ffi::Buffer<ffi::F32> pool_in
 // increasing order (the first `A`, padded with -1), their number, and whether some segment
 // crosses more block boundaries along an axis than followed.
 
-inline int32_t block_id(const float b[3], bool ok, int32_t G) {
-  bool inside = ok;
+inline int32_t block_id(const float b[3], int32_t G) {  // -1 outside the grid
+  bool inside = true;
   for (int k = 0; k < 3; ++k) inside = inside && (b[k] >= 0.0f) && (b[k] <= static_cast<float>(G - 1));
   if (!inside) return -1;
   int32_t bi[3];
@@ -315,9 +312,9 @@ ffi::Error Activate(ffi::Buffer<ffi::F32> depth, ffi::Buffer<ffi::F32> rays, ffi
       gap[k] = std::fabs(b1[k] - b0[k]);
       coarse = coarse || gap[k] > static_cast<float>(J);
     }
-    int32_t id = block_id(b0, true, G);
+    int32_t id = block_id(b0, G);
     if (id >= 0) touched[id] = 1;
-    id = block_id(b1, true, G);
+    id = block_id(b1, G);
     if (id >= 0) touched[id] = 1;
     for (int32_t j = 1; j <= J; ++j) {
       for (int k = 0; k < 3; ++k) {
@@ -328,7 +325,7 @@ ffi::Error Activate(ffi::Buffer<ffi::F32> depth, ffi::Buffer<ffi::F32> rays, ffi
         float b[3];
         for (int m = 0; m < 3; ++m)
           b[m] = m == k ? (dq[k] > 0.0f ? plane : plane - 1.0f) : std::floor(q0[m] + sk * dq[m]);
-        id = block_id(b, true, G);
+        id = block_id(b, G);
         if (id >= 0) touched[id] = 1;
       }
     }
@@ -577,9 +574,6 @@ ffi::Error Cast(ffi::ThreadPool pool_threads, ffi::Buffer<ffi::F32> voxels, ffi:
 }
 
 }  // namespace
-
-// Nanoseconds spent in the kernel since the library was loaded (a diagnostic for benchmarks).
-extern "C" int64_t JmvpsTsdfKernelNanos() { return g_nanos.load(); }
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JmvpsTsdfIntegrate, Integrate,
                               ffi::Ffi::Bind()
