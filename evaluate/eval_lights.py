@@ -10,6 +10,10 @@ figures and writes them to ``--out`` (JSON).
 
     python evaluate/eval_lights.py --out evaluate/results/lights.json
 
+``*_ring`` figures: the same directions projected onto the LED-ring model
+(:func:`jmvps.lights.fit_ring`: 8 LEDs equally spaced on a circle around the lens; per view, and
+the pool's directions after pooling), and the LED positions estimated from the ring-fitted pool.
+
 ``polar_bias_deg_pooled`` is the signed error of the pooled directions' angle from the camera
 axis (mean over LEDs; > 0: farther off-axis than the truth), the part of the error that pooling
 over stops keeps.
@@ -34,6 +38,7 @@ from jmvps.metrics import light_direction_error, light_intensity_error
 
 def evaluate_capture(params, config, capture, gt):
     per_view_dir, per_view_int, running_dir, running_int = [], [], [], []
+    per_view_ring, running_ring, ring_rms = [], [], []
     state = lights.init_pool(capture.num_lights)
     dirs_views, centres = [], []
     t_net = 0.0
@@ -47,9 +52,16 @@ def evaluate_capture(params, config, capture, gt):
         per_view_int.append(float(light_intensity_error(i, vgt.light_intensities)))
         running_dir.append(light_direction_error(np.asarray(state.directions), vgt.light_directions).mean())
         running_int.append(float(light_intensity_error(np.asarray(state.intensities), vgt.light_intensities)))
+        ring = lights.fit_ring(d)
+        per_view_ring.append(light_direction_error(np.asarray(ring.directions), vgt.light_directions).mean())
+        ring_rms.append(float(ring.rms_deg))
+        running_ring.append(light_direction_error(np.asarray(lights.fit_ring(np.asarray(state.directions)).directions),
+                                                  vgt.light_directions).mean())
         dirs_views.append(d)
         centres.append(lights.object_centre(vgt.depth, capture.K, vgt.normals))
     pooled_d, pooled_i = np.asarray(state.directions), np.asarray(state.intensities)
+    pooled_ring = np.asarray(lights.fit_ring(pooled_d).directions)
+    final_ring = [light_direction_error(pooled_ring, v.light_directions).mean() for v in gt.views]
     gt_mean = np.mean([v.light_directions for v in gt.views], axis=0)
     polar = lambda l: np.degrees(np.arccos(np.clip(-l[..., 2] / np.linalg.norm(l, axis=-1), -1.0, 1.0)))  # noqa: E731
     final_dir = [light_direction_error(pooled_d, v.light_directions).mean() for v in gt.views]
@@ -58,17 +70,23 @@ def evaluate_capture(params, config, capture, gt):
     true_centres = np.stack([np.linalg.solve(v.T_world_cam, [0.0, 0.0, 0.0, 1.0])[:3] for v in gt.views])
     rig_pooled = lights.estimate_led_positions(pooled_d, centres, plane_z=0.0)
     rig_free = lights.estimate_led_positions(np.stack(dirs_views), centres, plane_z=None)
+    rig_ring = lights.estimate_led_positions(pooled_ring, centres, plane_z=0.0)
     led_err = lambda rig: float(np.linalg.norm(rig.positions - gt.led_positions, axis=1).mean() * 1000)  # noqa: E731
     return {
         "dir_err_deg_per_view": float(np.mean(per_view_dir)),
         "dir_err_deg_per_view_max": float(np.max(per_view_dir)),
         "dir_err_deg_pooled_final": float(np.mean(final_dir)),
         "dir_err_deg_pooled_running": float(np.mean(running_dir)),
+        "dir_err_deg_per_view_ring": float(np.mean(per_view_ring)),
+        "dir_err_deg_pooled_final_ring": float(np.mean(final_ring)),
+        "dir_err_deg_pooled_running_ring": float(np.mean(running_ring)),
+        "ring_fit_rms_deg_per_view": float(np.mean(ring_rms)),
         "int_err_per_view": float(np.mean(per_view_int)),
         "int_err_pooled_final": float(np.mean(final_int)),
         "polar_bias_deg_pooled": float(np.mean(polar(pooled_d) - polar(gt_mean))),
         "centre_err_mm": float(np.linalg.norm(centres - true_centres, axis=1).mean() * 1000),
         "led_pos_err_mm_plane_prior": led_err(rig_pooled),
+        "led_pos_err_mm_plane_prior_ring": led_err(rig_ring),
         "led_pos_err_mm_free_3d": led_err(rig_free),
         "led_pos_condition_free_3d": float(np.median(rig_free.condition)),
         "lcnet_s_per_view": t_net / len(capture.views),
@@ -127,7 +145,8 @@ def main():
                 print(
                     f"{r['mesh']:>20s} {material:>8s} {decode:>15s}: dir {r['dir_err_deg_per_view']:.2f} deg/view, "
                     f"pooled {r['dir_err_deg_pooled_final']:.2f} deg, int {r['int_err_per_view']:.3f}/view "
-                    f"{r['int_err_pooled_final']:.3f} pooled, polar bias {r['polar_bias_deg_pooled']:+.2f} deg, LED pos {r['led_pos_err_mm_plane_prior']:.1f} mm (plane) "
+                    f"{r['int_err_pooled_final']:.3f} pooled, ring fit {r['dir_err_deg_per_view_ring']:.2f} deg/view "
+                    f"{r['dir_err_deg_pooled_final_ring']:.2f} pooled, polar bias {r['polar_bias_deg_pooled']:+.2f} deg, LED pos {r['led_pos_err_mm_plane_prior']:.1f} mm (plane) "
                     f"{r['led_pos_err_mm_free_3d']:.1f} mm (free)",
                     flush=True,
                 )
@@ -136,7 +155,8 @@ def main():
         sel = [r for r in rows if r["decode"] == decode]
         keys = [k for k, v in sel[0].items() if isinstance(v, float)]
         summary[decode] = {k: float(np.mean([r[k] for r in sel])) for k in keys}
-    targets = {"dir_err_deg_per_view": 5.0, "dir_err_deg_pooled_final": 3.0, "int_err_per_view": 0.07}
+    targets = {"dir_err_deg_per_view": 5.0, "dir_err_deg_pooled_final": 3.0, "int_err_per_view": 0.07,
+               "dir_err_deg_per_view_ring": 5.0, "dir_err_deg_pooled_final_ring": 3.0}
     for decode, s in summary.items():
         met = {k: s[k] <= v for k, v in targets.items()}
         s["targets_met"] = met

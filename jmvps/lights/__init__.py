@@ -1,5 +1,5 @@
-"""Uncalibrated light estimation: LCNet (SDPS-Net, Chen et al. CVPR 2019), rig pooling over stops
-and near-field LED position estimation (paper Sec. 3.2 (i)).
+"""Uncalibrated light estimation: LCNet (SDPS-Net, Chen et al. CVPR 2019), rig pooling over stops,
+the LED-ring prior (:func:`fit_ring`) and near-field LED position estimation (paper Sec. 3.2 (i)).
 
 Convention: light directions are unit vectors in the camera frame (OpenCV: x right, y down,
 z forward) from the object towards the light; intensities are relative (only ratios matter).
@@ -33,6 +33,7 @@ from ._lcnet import (
 )
 from ._nearfield import NearFieldRig, estimate_led_positions, object_centre, object_centre_traced, per_pixel_lights
 from ._pool import PoolState, init_pool, robust_mean_directions, robust_mean_scalars, update_pool
+from ._ring import RingFit, fit_ring, ring_directions
 from ._pretrained import WEIGHTS_PATH, load_pretrained, load_weights, save_weights
 from ._train import make_optimizer, make_train_step, predict_batch, prepare_batch
 
@@ -46,6 +47,7 @@ __all__ = [
     "LightSetConfig",
     "NearFieldRig",
     "PoolState",
+    "RingFit",
     "WEIGHTS_PATH",
     "angles_to_directions",
     "apply",
@@ -58,6 +60,7 @@ __all__ = [
     "encode_bins",
     "estimate_from_inputs",
     "estimate_led_positions",
+    "fit_ring",
     "init_lcnet",
     "init_pool",
     "lcnet_logits",
@@ -74,6 +77,7 @@ __all__ = [
     "prepare_batch",
     "preprocess",
     "render_light_sample",
+    "ring_directions",
     "robust_mean_directions",
     "robust_mean_scalars",
     "save_weights",
