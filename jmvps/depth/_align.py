@@ -144,14 +144,20 @@ def _fit_prior(p, ref, mask, *, robust, iterations, tukey_c, max_depth):
         sign = jnp.sign(jnp.sum(jnp.where(valid, jnp.sign(p0 - mp) * jnp.sign(y - my), 0.0)))
         s = jnp.where(sp > 0, sign * sy / jnp.where(sp > 0, sp, 1.0), 0.0)
         t = my - s * mp
-        for _ in range(iterations):
+
+        def reweight(_, st):
+            s, t = st
             r = jnp.where(valid, s * p0 + t - y, 0.0)
             sigma = 1.4826 * _masked_median(jnp.abs(r), valid)
             u = r / (tukey_c * jnp.maximum(sigma, 1e-12))
             wr = jnp.where(valid & (jnp.abs(u) < 1.0), (1.0 - u * u) ** 2, 0.0)
             s_new, t_new = _weighted_affine_fit(p0, y, wr)
             enough = jnp.sum(wr > 0) >= 2
-            s, t = jnp.where(enough, s_new, s), jnp.where(enough, t_new, t)
+            return jnp.where(enough, s_new, s), jnp.where(enough, t_new, t)
+
+        # a loop, not unrolled: the reweightings' order statistics are ~200 of the per-view step's
+        # 2450 compiled kernels when written out ten times
+        s, t = jax.lax.fori_loop(0, iterations, reweight, (s, t))
     any_ref = jnp.any(valid)
     t = jnp.where(any_ref, t, 1.0 / max_depth)
     s = jnp.where(any_ref, s, 0.0)
