@@ -17,6 +17,7 @@ import argparse
 import os
 import re
 import sys
+import time
 from typing import Callable, Optional, Sequence
 
 __all__ = ["main", "build_parser", "COMMANDS", "EXIT_OK", "EXIT_ERROR", "EXIT_INTERRUPTED"]
@@ -301,24 +302,42 @@ def _use_compilation_cache(value: Optional[str]) -> Optional[str]:
 
 
 def _run_reconstruct(args) -> int:
-    from .pipeline import PipelineConfig, reconstruct
+    from .pipeline import PipelineConfig, Session, load_models, reconstruct
+    from .pipeline._finish import Precompiler
 
     capture = args.capture
     out = os.path.abspath(args.out)
+    config = PipelineConfig(lights=args.lights, normals_method=args.normals, num_samples=args.samples,
+                            refine_mode=args.refine, drift=args.drift, tsdf_resolution=args.resolution, seed=args.seed)
+    _use_compilation_cache(args.compilation_cache)
+    models = None
     if capture is None:
         capture = os.path.join(out, "capture")
         if not os.path.isfile(os.path.join(capture, "capture.json")):
             sim_args = build_parser().parse_args(["simulate", "--object", args.object, "--seed", str(args.seed),
                                                   "--out", capture] + ([] if args.progress else ["--no-progress"]))
-            code = _run_simulate(sim_args)
+            # the per-view step compiles (and the TSDF kernel builds, once per machine) in a
+            # background thread while the capture is simulated: the rig's intrinsics, image size
+            # and LEDs are known before a single image is rendered
+            sim_cfg = _simulate_config(sim_args)
+            models = load_models(config)
+            warm = Session(sim_cfg.K, sim_cfg.image_size, config, models,
+                           led_positions=sim_cfg.ring.positions(sim_cfg.fired_led_ids))
+            t0 = time.perf_counter()
+            with Precompiler([warm.warmup] if warm.uses_step else []) as pre:
+                code = _run_simulate(sim_args)
+            if pre.jobs and not pre.errors:
+                print(f"compiled the per-view step alongside the simulation ({time.perf_counter() - t0:.1f} s for both)")
+            for e in pre.errors:  # the first view then compiles it instead
+                print(f"warning: compiling the step ahead failed ({type(e).__name__}: {e}); the first view compiles it",
+                      file=sys.stderr)
+            del warm
             if code != EXIT_OK:
                 return code
     elif not os.path.isfile(os.path.join(capture, "capture.json")):
         raise CommandError(f"{capture}: not a capture folder (no capture.json)")
-    config = PipelineConfig(lights=args.lights, normals_method=args.normals, num_samples=args.samples,
-                            refine_mode=args.refine, drift=args.drift, tsdf_resolution=args.resolution, seed=args.seed)
-    _use_compilation_cache(args.compilation_cache)
-    res = reconstruct(capture, out, config=config, resume=args.resume, progress=args.progress, max_views=args.max_views)
+    res = reconstruct(capture, out, config=config, models=models, resume=args.resume, progress=args.progress,
+                      max_views=args.max_views)
     if res.mesh is None:
         print(f"stopped after {len(res.names)} views; continue with --resume")
         return EXIT_OK

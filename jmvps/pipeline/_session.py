@@ -166,6 +166,31 @@ class Session:
         self._checkpoint(res)
         return res
 
+    def warmup(self) -> float:
+        """Compiles the per-view step for this session's shapes before the first view arrives.
+
+        With the step engine the first :meth:`process` call otherwise spends ~30 s compiling
+        (and, once per machine, building the TSDF kernel); call this while the robot drives to
+        its first stop, or in a background thread while a capture is read or simulated (``jmvps
+        reconstruct`` does so for its simulated default object). Nothing is computed: the step is
+        traced and compiled for a view of this session's image size and LED count (JAX's
+        ahead-of-time ``lower(...).compile()``), and the compiled program is what the first view
+        then runs (also in another session with the same settings and networks). Returns the
+        seconds it took; 0 with the stages engine (which compiles each stage on first use).
+        """
+        if not self.uses_step:
+            return 0.0
+        t0 = time.perf_counter()
+        if self._step_params is None:
+            self._step_params = _step.step_params(self.K, self.image_size, self.led_positions, config=self.config,
+                                                  models=self.models)
+        state = self._step_state if self._step_state is not None else self._state_for_step()
+        H, W = self.image_size
+        view = _step.StepView(jnp.zeros((len(self.led_positions), H, W), jnp.float32), jnp.zeros((H, W), bool),
+                              jnp.eye(4, dtype=jnp.float32), jnp.asarray(True))
+        _step.compile_step(self._step_params, state, view)
+        return time.perf_counter() - t0
+
     @property
     def uses_step(self) -> bool:
         """Whether the views run through the one jitted :func:`jmvps.pipeline.step`

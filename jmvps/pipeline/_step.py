@@ -494,6 +494,15 @@ def step(params: StepParams, state: StepState, view: StepView):
     return _step_jit(params, state, view)
 
 
+def compile_step(params: StepParams, state: StepState, view: StepView):
+    """Compiles :func:`step` for these arguments' shapes without running it (nothing is donated);
+    a later :func:`step` with the same shapes and static params runs that program."""
+    _check_view(params, view)
+    view = StepView(jnp.asarray(view.images, jnp.float32), jnp.asarray(view.mask, bool),
+                    jnp.asarray(view.T_world_cam_nominal, jnp.float32), jnp.asarray(view.has_nominal, bool))
+    return _step_jit.lower(params, state, view).compile()
+
+
 @functools.partial(jax.jit, donate_argnums=(1,))
 def _step_jit(params: StepParams, state: StepState, view: StepView):
     st = params.static

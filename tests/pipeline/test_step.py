@@ -223,3 +223,25 @@ def test_prior_only_fuses_the_object_pixels_only(capture, models):
     session = pipeline.Session(cap.K, cap.image_size, cfg_stages, models, led_positions=cap.led_positions)
     r = session.process(cap.views[0])
     assert np.all(r.depth[~cap.views[0].mask] == 0)
+
+
+def test_warmup_compiles_the_step_ahead(capture, models):
+    """``Session.warmup`` compiles the step before any view (nothing runs); a later session with
+    the same settings then runs its first view on that program instead of compiling it. The
+    seed makes the settings differ from every other test's, so the warm-up has to compile."""
+    cap, _ = capture
+    cfg = dataclasses.replace(CONFIG, engine="step", seed=7)
+    a = pipeline.Session(cap.K, cap.image_size, cfg, models, led_positions=cap.led_positions)
+    with pipeline.CompileCounter() as warm:
+        assert a.warmup() > 0
+    assert a.results == [] and a.volume is None
+    b = pipeline.Session(cap.K, cap.image_size, cfg, models, led_positions=cap.led_positions)
+    with pipeline.CompileCounter() as first:
+        r = b.process(cap.views[0])
+    assert r.fused
+    assert warm.count >= 1 and first.seconds < 0.2 * warm.seconds, (warm.count, warm.seconds, first.count, first.seconds)
+    stages = pipeline.Session(cap.K, cap.image_size, dataclasses.replace(cfg, engine="stages"), models,
+                              led_positions=cap.led_positions)
+    with pipeline.CompileCounter() as none:
+        assert stages.warmup() == 0.0
+    assert none.count == 0
