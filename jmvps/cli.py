@@ -17,6 +17,7 @@ import argparse
 import os
 import re
 import sys
+import threading
 import time
 from typing import Callable, Optional, Sequence
 
@@ -166,7 +167,7 @@ def _simulate_config(args):
     )
 
 
-def _run_simulate(args) -> int:
+def _run_simulate(args, on_ready: Optional[Callable[[], None]] = None) -> int:
     from tqdm.auto import tqdm
 
     from .io import CaptureWriter
@@ -192,6 +193,8 @@ def _run_simulate(args) -> int:
         gt_led_positions=led_positions,
         overwrite=args.overwrite,
     )
+    if on_ready is not None:  # (the output folder is usable)
+        on_ready()
     # simulate_capture rather than the simulate_views stream: the auto exposure and the
     # external lights that go into Capture.meta only come back with the whole capture.
     capture, gt = simulate_capture(mesh, config, seed=args.seed, progress=args.progress)
@@ -303,7 +306,6 @@ def _use_compilation_cache(value: Optional[str]) -> Optional[str]:
 
 def _run_reconstruct(args) -> int:
     from .pipeline import PipelineConfig, Session, load_models, reconstruct
-    from .pipeline._finish import Precompiler
 
     capture = args.capture
     out = os.path.abspath(args.out)
@@ -312,6 +314,7 @@ def _run_reconstruct(args) -> int:
     _use_compilation_cache(args.compilation_cache)
     models = None
     if capture is None:
+        os.makedirs(out, exist_ok=True)  # (reconstruct makes it anyway; an unusable --out fails here, at once)
         capture = os.path.join(out, "capture")
         if not os.path.isfile(os.path.join(capture, "capture.json")):
             sim_args = build_parser().parse_args(["simulate", "--object", args.object, "--seed", str(args.seed),
@@ -323,14 +326,31 @@ def _run_reconstruct(args) -> int:
             models = load_models(config)
             warm = Session(sim_cfg.K, sim_cfg.image_size, config, models,
                            led_positions=sim_cfg.ring.positions(sim_cfg.fired_led_ids))
+            errors: list = []
+
+            def warm_up():
+                try:
+                    warm.warmup()
+                except Exception as e:  # noqa: BLE001 - the first view then compiles the step itself
+                    errors.append(e)
+
+            # not a daemon: XLA cannot be interrupted, and a process that exits while it compiles
+            # aborts, so an interrupted run waits for it (started after the output folder is checked)
+            thread = threading.Thread(target=warm_up, name="jmvps-warmup")
             t0 = time.perf_counter()
-            with Precompiler([warm.warmup] if warm.uses_step else []) as pre:
-                code = _run_simulate(sim_args)
-            if pre.jobs and not pre.errors:
-                print(f"compiled the per-view step alongside the simulation ({time.perf_counter() - t0:.1f} s for both)")
-            for e in pre.errors:  # the first view then compiles it instead
-                print(f"warning: compiling the step ahead failed ({type(e).__name__}: {e}); the first view compiles it",
-                      file=sys.stderr)
+            try:
+                code = _run_simulate(sim_args, on_ready=thread.start if warm.uses_step else None)
+            except BaseException:
+                if thread.is_alive():
+                    print("jmvps reconstruct: waiting for the background compilation to end ...", file=sys.stderr)
+                raise
+            if thread.ident is not None:
+                thread.join()
+                if errors:
+                    print(f"warning: compiling the step ahead failed ({type(errors[0]).__name__}: {errors[0]}); "
+                          "the first view compiles it", file=sys.stderr)
+                elif code == EXIT_OK:
+                    print(f"compiled the per-view step alongside the simulation ({time.perf_counter() - t0:.1f} s for both)")
             del warm
             if code != EXIT_OK:
                 return code

@@ -51,6 +51,15 @@ def test_reconstruct_rejects_a_folder_that_is_not_a_capture(tmp_path, capsys):
     assert "not a capture folder" in capsys.readouterr().err
 
 
+def test_reconstruct_default_rejects_an_unusable_out_before_simulating(tmp_path, capsys):
+    # (before the simulation and the step's background compilation start: an error at once)
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    assert main(["reconstruct", "--out", str(blocker), "--no-progress"]) == 2
+    assert "File exists" in capsys.readouterr().err
+    assert not (tmp_path / "a_file" / "capture").exists()
+
+
 def test_evaluate_missing_mesh(tmp_path, capsys):
     assert main(["evaluate", str(tmp_path / "nope.ply"), str(tmp_path / "gt.ply")]) == 2
     assert "no such mesh file" in capsys.readouterr().err
