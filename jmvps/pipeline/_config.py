@@ -52,6 +52,15 @@ class PipelineConfig:
             rotation error 0.60 / 0.60 deg; the pooled LED directions (a reported diagnostic) 0.91
             / 1.42 deg off (seed 1: F 0.907 both, 0.92 / 1.40 deg); the step 0.60 -> 0.52 s per later
             view (alternating in one process, load 3.6).
+        ring_prior: without known LED positions (``Session(led_positions=None)``): project the
+            pooled LCNet directions onto the LED-ring model (:func:`jmvps.lights.fit_ring`: LEDs
+            equally spaced on a circle around the lens) before the LED positions are estimated
+            from them. Measured by ``evaluate/eval_lights.py`` (5 shared meshes x 2 materials):
+            LED positions 6.2 -> 5.2 mm off, pooled directions 3.17 -> 2.52 deg; README's demo
+            capture reconstructed without its LED positions: F 0.113 -> 0.161 (0.978 with the
+            known positions: this mode stays far from usable). Off by default:
+            it assumes that the images are the ring's slots 0..L-1 in order (every LED fired; a
+            subset such as Table 6's would need its slot ids).
         light_model: ``"near"`` (point LEDs at the capture's known positions, or positions
             estimated from the pooled directions; per-pixel light vectors from the current depth)
             or ``"distant"`` (one direction per LED, as SDPS-Net/CNN-PS assume). On our rig (LEDs
@@ -233,6 +242,7 @@ class PipelineConfig:
 
     lights: Literal["lcnet", "lcnet_single", "ground_truth"] = "lcnet"
     lcnet_symmetrize: Optional[bool] = None
+    ring_prior: bool = False
     light_model: Literal["near", "distant"] = "near"
     light_iterations: int = 2
     led_mu: float = 1.0

@@ -518,8 +518,10 @@ class Session:
         if self.led_positions is not None:
             P = self.led_positions
         else:
-            rig = lights_mod.estimate_led_positions(np.stack(self._dir_hist + [np.asarray(dirs, np.float64)]),
-                                                    np.stack(self._centres + [centre]), plane_z=0.0)
+            hist = np.stack(self._dir_hist + [np.asarray(dirs, np.float64)])
+            if cfg.ring_prior and hist.shape[1] >= 3:  # the rig's structure (jmvps.lights.fit_ring)
+                hist = np.stack([np.asarray(lights_mod.fit_ring(d).directions, np.float64) for d in hist])
+            rig = lights_mod.estimate_led_positions(hist, np.stack(self._centres + [centre]), plane_z=0.0)
             P = np.asarray(rig.positions, np.float64)
         v = centre[None] - P
         dist = np.linalg.norm(v, axis=1)

@@ -205,6 +205,55 @@ def test_session_symmetrises_lcnet_only_without_led_positions(capture, models, m
         assert seen[-1] is want
 
 
+def test_ring_prior_feeds_the_led_estimate_ring_directions(capture, models, monkeypatch):
+    """``PipelineConfig.ring_prior``: without known LED positions the pooled directions are
+    projected onto the LED ring before the positions are estimated from them."""
+    from jmvps import lights
+    from jmvps.pipeline import _session
+
+    cap, gt = capture
+    seen = []
+    real = _session.lights_mod.estimate_led_positions
+
+    def spy(directions, centres, **kw):
+        seen.append(np.array(directions))
+        return real(directions, centres, **kw)
+
+    monkeypatch.setattr(_session.lights_mod, "estimate_led_positions", spy)
+    rng = np.random.default_rng(0)
+    g = gt.views[0]
+    noisy = g.light_directions + rng.normal(0.0, 0.03, g.light_directions.shape)
+    for ring in (False, True):
+        cfg = dataclasses.replace(CONFIG, engine="stages", ring_prior=ring, calibrate_intensities=False, light_depth_scale="off")
+        s = pipeline.Session(cap.K, cap.image_size, cfg, models, led_positions=None)
+        s._light_model(noisy, g.light_intensities, g.depth, cap.views[0].mask)
+    raw, fitted = seen
+    assert float(lights.fit_ring(raw[0]).rms_deg) > 0.5
+    assert float(lights.fit_ring(fitted[0]).rms_deg) < 0.05
+
+
+def test_warmup_compiles_the_step_ahead(capture, models):
+    """``Session.warmup`` compiles the step before any view (nothing runs); a later session with
+    the same settings then runs its first view on that program instead of compiling it. No
+    earlier test compiles these settings (the next test reuses the program)."""
+    cap, _ = capture
+    cfg = dataclasses.replace(CONFIG, refine_mode="prior_only")
+    a = pipeline.Session(cap.K, cap.image_size, cfg, models, led_positions=cap.led_positions)
+    with pipeline.CompileCounter() as warm:
+        assert a.warmup() > 0
+    assert a.results == [] and a.volume is None
+    b = pipeline.Session(cap.K, cap.image_size, cfg, models, led_positions=cap.led_positions)
+    with pipeline.CompileCounter() as first:
+        r = b.process(cap.views[0])
+    assert r.fused
+    assert warm.count >= 1 and first.seconds < 0.2 * warm.seconds, (warm.count, warm.seconds, first.count, first.seconds)
+    stages = pipeline.Session(cap.K, cap.image_size, dataclasses.replace(cfg, engine="stages"), models,
+                              led_positions=cap.led_positions)
+    with pipeline.CompileCounter() as none:
+        assert stages.warmup() == 0.0
+    assert none.count == 0
+
+
 def test_prior_only_fuses_the_object_pixels_only(capture, models):
     """``refine_mode="prior_only"`` (paper Fig. 6a's ablation): the step's prior is filled outside
     its usable pixels, and that filler was once fused as a wall 1 m away (the volume then spanned
@@ -224,24 +273,3 @@ def test_prior_only_fuses_the_object_pixels_only(capture, models):
     r = session.process(cap.views[0])
     assert np.all(r.depth[~cap.views[0].mask] == 0)
 
-
-def test_warmup_compiles_the_step_ahead(capture, models):
-    """``Session.warmup`` compiles the step before any view (nothing runs); a later session with
-    the same settings then runs its first view on that program instead of compiling it. The
-    seed makes the settings differ from every other test's, so the warm-up has to compile."""
-    cap, _ = capture
-    cfg = dataclasses.replace(CONFIG, engine="step", seed=7)
-    a = pipeline.Session(cap.K, cap.image_size, cfg, models, led_positions=cap.led_positions)
-    with pipeline.CompileCounter() as warm:
-        assert a.warmup() > 0
-    assert a.results == [] and a.volume is None
-    b = pipeline.Session(cap.K, cap.image_size, cfg, models, led_positions=cap.led_positions)
-    with pipeline.CompileCounter() as first:
-        r = b.process(cap.views[0])
-    assert r.fused
-    assert warm.count >= 1 and first.seconds < 0.2 * warm.seconds, (warm.count, warm.seconds, first.count, first.seconds)
-    stages = pipeline.Session(cap.K, cap.image_size, dataclasses.replace(cfg, engine="stages"), models,
-                              led_positions=cap.led_positions)
-    with pipeline.CompileCounter() as none:
-        assert stages.warmup() == 0.0
-    assert none.count == 0
