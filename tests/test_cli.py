@@ -183,3 +183,29 @@ def test_compilation_cache_folder():
     assert compilation_cache_dir("/z", {"JMVPS_CACHE_DIR": "/y"}) == "/z"
     assert compilation_cache_dir("off", {"JMVPS_CACHE_DIR": "/y"}) is None
     assert compilation_cache_dir(None, {"JMVPS_CACHE_DIR": "OFF"}) is None
+
+
+def test_reconstruct_default_compiles_the_step_while_simulating(tmp_path, monkeypatch, capsys):
+    """README's main command (no CAPTURE: simulate the default object, reconstruct it), shrunk to
+    3 views of 64 px: the step is compiled in the background during the simulation, so the first
+    view compiles almost nothing."""
+    import dataclasses
+    import json
+
+    from jmvps import cli
+
+    real = cli._simulate_config
+
+    def tiny(args):
+        return dataclasses.replace(real(args), image_size=(64, 64), fx=62.0, fy=60.0, cx=31.7, cy=32.4, num_stops=3)
+
+    monkeypatch.setattr(cli, "_simulate_config", tiny)
+    out = tmp_path / "rec"
+    assert main(["reconstruct", "--out", str(out), "--no-progress", "--resolution", "64", "--samples", "2",
+                 "--drift", "none"]) == 0
+    printed = capsys.readouterr().out
+    assert "compiled the per-view step alongside the simulation" in printed
+    report = json.loads((out / "report.json").read_text())
+    assert report["num_fused"] >= 2 and (out / "mesh.ply").is_file()
+    first = report["compilations"]["seconds"][0]
+    assert first < 2.0, report["compilations"]  # the step itself takes ~15 s to compile
