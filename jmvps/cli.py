@@ -311,7 +311,6 @@ def _run_reconstruct(args) -> int:
     out = os.path.abspath(args.out)
     config = PipelineConfig(lights=args.lights, normals_method=args.normals, num_samples=args.samples,
                             refine_mode=args.refine, drift=args.drift, tsdf_resolution=args.resolution, seed=args.seed)
-    _use_compilation_cache(args.compilation_cache)
     models = None
     if capture is None:
         os.makedirs(out, exist_ok=True)  # (reconstruct makes it anyway; an unusable --out fails here, at once)
@@ -319,6 +318,7 @@ def _run_reconstruct(args) -> int:
         if not os.path.isfile(os.path.join(capture, "capture.json")):
             sim_args = build_parser().parse_args(["simulate", "--object", args.object, "--seed", str(args.seed),
                                                   "--out", capture] + ([] if args.progress else ["--no-progress"]))
+            _use_compilation_cache(args.compilation_cache)
             # the per-view step compiles (and the TSDF kernel builds, once per machine) in a
             # background thread while the capture is simulated: the rig's intrinsics, image size
             # and LEDs are known before a single image is rendered
@@ -356,6 +356,7 @@ def _run_reconstruct(args) -> int:
                 return code
     elif not os.path.isfile(os.path.join(capture, "capture.json")):
         raise CommandError(f"{capture}: not a capture folder (no capture.json)")
+    _use_compilation_cache(args.compilation_cache)  # (keeps a cache already set up above)
     res = reconstruct(capture, out, config=config, models=models, resume=args.resume, progress=args.progress,
                       max_views=args.max_views)
     if res.mesh is None:

@@ -202,7 +202,7 @@ def test_reconstruct_default_compiles_the_step_while_simulating(tmp_path, monkey
     monkeypatch.setattr(cli, "_simulate_config", tiny)
     out = tmp_path / "rec"
     assert main(["reconstruct", "--out", str(out), "--no-progress", "--resolution", "64", "--samples", "2",
-                 "--drift", "none"]) == 0
+                 "--drift", "none", "--compilation-cache", "off"]) == 0
     printed = capsys.readouterr().out
     assert "compiled the per-view step alongside the simulation" in printed
     report = json.loads((out / "report.json").read_text())
