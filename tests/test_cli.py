@@ -201,8 +201,10 @@ def test_reconstruct_default_compiles_the_step_while_simulating(tmp_path, monkey
 
     monkeypatch.setattr(cli, "_simulate_config", tiny)
     out = tmp_path / "rec"
+    # (seed 3: settings no other test compiles; with tests/pipeline's CONFIG the step would come
+    # compiled into a test that checks that its first view compiles)
     assert main(["reconstruct", "--out", str(out), "--no-progress", "--resolution", "64", "--samples", "2",
-                 "--drift", "none", "--compilation-cache", "off"]) == 0
+                 "--drift", "none", "--seed", "3", "--compilation-cache", "off"]) == 0
     printed = capsys.readouterr().out
     assert "compiled the per-view step alongside the simulation" in printed
     report = json.loads((out / "report.json").read_text())
