@@ -17,7 +17,6 @@ import argparse
 import os
 import re
 import sys
-import threading
 import time
 from typing import Callable, Optional, Sequence
 
@@ -306,6 +305,7 @@ def _use_compilation_cache(value: Optional[str]) -> Optional[str]:
 
 def _run_reconstruct(args) -> int:
     from .pipeline import PipelineConfig, Session, load_models, reconstruct
+    from .pipeline._finish import Precompiler
 
     capture = args.capture
     out = os.path.abspath(args.out)
@@ -326,31 +326,22 @@ def _run_reconstruct(args) -> int:
             models = load_models(config)
             warm = Session(sim_cfg.K, sim_cfg.image_size, config, models,
                            led_positions=sim_cfg.ring.positions(sim_cfg.fired_led_ids))
-            errors: list = []
-
-            def warm_up():
-                try:
-                    warm.warmup()
-                except Exception as e:  # noqa: BLE001 - the first view then compiles the step itself
-                    errors.append(e)
-
-            # not a daemon: XLA cannot be interrupted, and a process that exits while it compiles
-            # aborts, so an interrupted run waits for it (started after the output folder is checked)
-            thread = threading.Thread(target=warm_up, name="jmvps-warmup")
+            # not a daemon thread (started once the output folder is checked): an interrupted
+            # run waits for XLA rather than aborting the process at exit
+            pre = Precompiler([warm.warmup] if warm.uses_step else [], daemon=False)
             t0 = time.perf_counter()
             try:
-                code = _run_simulate(sim_args, on_ready=thread.start if warm.uses_step else None)
+                code = _run_simulate(sim_args, on_ready=pre.start if pre.jobs else None)
             except BaseException:
-                if thread.is_alive():
+                if pre.running:
                     print("jmvps reconstruct: waiting for the background compilation to end ...", file=sys.stderr)
                 raise
-            if thread.ident is not None:
-                thread.join()
-                if errors:
-                    print(f"warning: compiling the step ahead failed ({type(errors[0]).__name__}: {errors[0]}); "
-                          "the first view compiles it", file=sys.stderr)
-                elif code == EXIT_OK:
-                    print(f"compiled the per-view step alongside the simulation ({time.perf_counter() - t0:.1f} s for both)")
+            pre.join()
+            for e in pre.errors:  # the first view then compiles the step itself
+                print(f"warning: compiling the step ahead failed ({type(e).__name__}: {e}); the first view compiles it",
+                      file=sys.stderr)
+            if pre.jobs and not pre.errors and code == EXIT_OK:
+                print(f"compiled the per-view step alongside the simulation ({time.perf_counter() - t0:.1f} s for both)")
             del warm
             if code != EXIT_OK:
                 return code

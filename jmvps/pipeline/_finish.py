@@ -102,12 +102,14 @@ class Precompiler:
     then compiles as it would have); its exception is kept in ``errors``.
 
     Use as a context manager: the thread is joined on exit, so no compilation outlives the stage
-    that asked for it."""
+    that asked for it; or call :meth:`start` and :meth:`join`. ``daemon=False``: a process that
+    ends while the thread compiles waits for it (XLA cannot be interrupted, and a process exiting
+    during a compilation aborts)."""
 
-    def __init__(self, jobs: Sequence[Callable[[], object]]):
+    def __init__(self, jobs: Sequence[Callable[[], object]], *, daemon: bool = True):
         self.jobs = list(jobs)
         self.errors: list = []
-        self._thread = threading.Thread(target=self._run, name="jmvps-precompile", daemon=True)
+        self._thread = threading.Thread(target=self._run, name="jmvps-precompile", daemon=daemon)
 
     def _run(self):
         for job in self.jobs:
@@ -116,14 +118,26 @@ class Precompiler:
             except Exception as e:  # noqa: BLE001 - a failed warm-up only costs the compile later
                 self.errors.append(e)
 
-    def __enter__(self) -> "Precompiler":
+    @property
+    def running(self) -> bool:
+        return self._thread.is_alive()
+
+    def start(self) -> None:
         self._thread.start()
+
+    def join(self) -> None:
+        """Waits for the jobs (returns at once if the thread was never started)."""
+        if self._thread.ident is not None:
+            self._thread.join()
+
+    def __enter__(self) -> "Precompiler":
+        self.start()
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is not None and not issubclass(exc_type, Exception):  # Ctrl-C: do not wait for XLA
             return
-        self._thread.join()
+        self.join()
 
 
 @contextlib.contextmanager

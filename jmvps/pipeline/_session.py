@@ -134,6 +134,7 @@ class Session:
         self.led_positions = None if led_positions is None else np.asarray(led_positions, np.float64)
         self._centres: list[np.ndarray] = []  # per-view object centres (camera frame), for the rig estimate
         self._dir_hist: list[np.ndarray] = []
+        self._ring_hist: list[np.ndarray] = []  # _dir_hist through lights.fit_ring (config.ring_prior)
         self._log_e: list[np.ndarray] = []  # per fused-or-not view calibrated log LED intensities (mean 0)
         self._e_logmean: Optional[float] = None  # common log intensity scale (first stop)
         self.results: list[ViewResult] = []
@@ -184,11 +185,12 @@ class Session:
         if self._step_params is None:
             self._step_params = _step.step_params(self.K, self.image_size, self.led_positions, config=self.config,
                                                   models=self.models)
-        state = self._step_state if self._step_state is not None else self._state_for_step()
+        if self._step_state is None:  # (the state the first view would make: it is kept for it)
+            self._step_state = self._state_for_step()
         H, W = self.image_size
         view = _step.StepView(jnp.zeros((len(self.led_positions), H, W), jnp.float32), jnp.zeros((H, W), bool),
                               jnp.eye(4, dtype=jnp.float32), jnp.asarray(True))
-        _step.compile_step(self._step_params, state, view)
+        _step.compile_step(self._step_params, self._step_state, view)
         return time.perf_counter() - t0
 
     @property
@@ -518,10 +520,13 @@ class Session:
         if self.led_positions is not None:
             P = self.led_positions
         else:
-            hist = np.stack(self._dir_hist + [np.asarray(dirs, np.float64)])
-            if cfg.ring_prior and hist.shape[1] >= 3:  # the rig's structure (jmvps.lights.fit_ring)
-                hist = np.stack([np.asarray(lights_mod.fit_ring(d).directions, np.float64) for d in hist])
-            rig = lights_mod.estimate_led_positions(hist, np.stack(self._centres + [centre]), plane_z=0.0)
+            hist = self._dir_hist + [np.asarray(dirs, np.float64)]
+            if cfg.ring_prior and len(dirs) >= 3:  # the rig's structure (jmvps.lights.fit_ring)
+                ring = lambda d: np.asarray(lights_mod.fit_ring(d).directions, np.float64)  # noqa: E731
+                # each stored view's directions are fitted once (the history grows by one per view)
+                self._ring_hist += [ring(d) for d in self._dir_hist[len(self._ring_hist):]]
+                hist = self._ring_hist + [ring(hist[-1])]
+            rig = lights_mod.estimate_led_positions(np.stack(hist), np.stack(self._centres + [centre]), plane_z=0.0)
             P = np.asarray(rig.positions, np.float64)
         v = centre[None] - P
         dist = np.linalg.norm(v, axis=1)

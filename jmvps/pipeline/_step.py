@@ -479,6 +479,13 @@ def _check_view(params: StepParams, view: StepView):
 
 
 # ------------------------------------------------------------------------------ the step
+def _step_view(params: StepParams, view: StepView) -> StepView:
+    """``view`` checked against ``params`` and with the dtypes the compiled step takes."""
+    _check_view(params, view)
+    return StepView(jnp.asarray(view.images, jnp.float32), jnp.asarray(view.mask, bool),
+                    jnp.asarray(view.T_world_cam_nominal, jnp.float32), jnp.asarray(view.has_nominal, bool))
+
+
 def step(params: StepParams, state: StepState, view: StepView):
     """Processes one stop; returns ``(new_state, StepOutputs)`` (see the module docstring).
 
@@ -488,19 +495,13 @@ def step(params: StepParams, state: StepState, view: StepView):
     Raises:
         ValueError: a view whose shapes do not match the params (checked before tracing).
     """
-    _check_view(params, view)
-    view = StepView(jnp.asarray(view.images, jnp.float32), jnp.asarray(view.mask, bool),
-                    jnp.asarray(view.T_world_cam_nominal, jnp.float32), jnp.asarray(view.has_nominal, bool))
-    return _step_jit(params, state, view)
+    return _step_jit(params, state, _step_view(params, view))
 
 
 def compile_step(params: StepParams, state: StepState, view: StepView):
     """Compiles :func:`step` for these arguments' shapes without running it (nothing is donated);
     a later :func:`step` with the same shapes and static params runs that program."""
-    _check_view(params, view)
-    view = StepView(jnp.asarray(view.images, jnp.float32), jnp.asarray(view.mask, bool),
-                    jnp.asarray(view.T_world_cam_nominal, jnp.float32), jnp.asarray(view.has_nominal, bool))
-    return _step_jit.lower(params, state, view).compile()
+    return _step_jit.lower(params, state, _step_view(params, view)).compile()
 
 
 @functools.partial(jax.jit, donate_argnums=(1,))
